@@ -51,11 +51,110 @@ def _root(
     )
 
 
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WIDTHxHEIGHT like 320x240, got {text!r}") from None
+    return w, h
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Argument(help="Output folder (ReplicaMultiagent layout).")],
+    agents: Annotated[int, typer.Option(help="Number of agents.")] = 2,
+    frames: Annotated[int, typer.Option(help="Frames per agent.")] = 300,
+    size: Annotated[str, typer.Option(help="Frame size WIDTHxHEIGHT.")] = "320x240",
+    seed: Annotated[int, typer.Option(help="Scene and path seed (deterministic).")] = 0,
+    noise: Annotated[bool, typer.Option("--noise", help="Add Kinect-like depth noise and dropout.")] = False,
+    reuse: Annotated[bool, typer.Option("--reuse", help="Keep an existing dataset made with the same settings.")] = False,
+) -> None:
+    """Write a synthetic multi-agent RGB-D dataset with exact ground truth.
+
+    Example: coko synth out/scene --agents 3 --frames 200 --size 320x240 --seed 1
+    """
+    from cokoslam.synth import generate_dataset, matches_manifest
+
+    width, height = _parse_size(size)
+    if reuse and matches_manifest(out, agents=agents, frames=frames, width=width, height=height, seed=seed, depth_noise=noise):
+        typer.echo(f"reusing {out} (same settings)")
+        return
+    summary = generate_dataset(out, agents=agents, frames=frames, width=width, height=height, seed=seed, depth_noise=noise)
+    typer.echo(f"wrote {summary.agents} agents x {summary.frames} frames at {width}x{height} to {out} in {summary.seconds:.1f} s")
+    typer.echo(f"  contact sheet: {summary.contact_sheet}\n  trajectories:  {summary.topview}")
+
+
+@dataset_app.command("info")
+def dataset_info(
+    path: Annotated[Path, typer.Argument(help="Dataset folder.")],
+    kind: Annotated[str, typer.Option(help="Loader name, or auto to detect it.")] = "auto",
+    resize: Annotated[Optional[str], typer.Option(help="Downscale to WIDTHxHEIGHT.")] = None,
+) -> None:
+    """Summarise a dataset: agents, frames, intrinsics, depth range, ground truth.
+
+    Example: coko dataset info ../shared/data/icl_livingroom1_micro
+    """
+    from cokoslam.datasets import describe, load_dataset
+
+    ds = load_dataset(kind, path, resize=_parse_size(resize) if resize else None)
+    typer.echo(describe(ds))
+
+
+@config_app.command("dump")
+def config_dump(
+    config: Annotated[str, typer.Argument(help="Shipped config name (e.g. synthetic) or YAML path.")],
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
+) -> None:
+    """Print the resolved configuration (all keys, defaults included).
+
+    Example: coko config dump synthetic --set tracking.iterations=20
+    """
+    from cokoslam.config import dump_config, load_config
+
+    typer.echo(dump_config(load_config(config, set_ or [])), nl=False)
+
+
+@config_app.command("list")
+def config_list() -> None:
+    """List the shipped configs."""
+    from cokoslam.config import shipped_config_names
+
+    for name in shipped_config_names():
+        typer.echo(name)
+
+
+bench_app = typer.Typer(help="Benchmarks (tables with ratios against a baseline in the same run).", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("raster")
+def bench_raster(
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON rows instead of a table.")] = False,
+    quick: Annotated[bool, typer.Option("--quick", help="Only the 50k Gaussians / 320x240 case.")] = False,
+    threads: Annotated[int, typer.Option(help="Native threads (0 = all cores).")] = 0,
+) -> None:
+    """Rasterizer benchmark: forward and forward+backward, cpu vs torch backends.
+
+    Example: coko bench raster --json > raster.json
+    """
+    import json
+
+    from cokoslam.rasterizer.benchmark import DEFAULT_RESOLUTIONS, DEFAULT_SIZES, format_table, run_raster_benchmark
+
+    sizes, resolutions = ((50_000,), ((320, 240),)) if quick else (DEFAULT_SIZES, DEFAULT_RESOLUTIONS)
+    rows = run_raster_benchmark(sizes=sizes, resolutions=resolutions, num_threads=threads)
+    typer.echo(json.dumps(rows, indent=2) if json_out else format_table(rows))
+
+
 def main() -> None:
-    """Console entry point: library errors become one line on stderr and exit code 2."""
+    """Console entry point: library errors become one line on stderr and exit code 2.
+
+    CokoError is ours; ValueError is what library functions raise for bad arguments, and OSError
+    what the file system raises. Everything else is a bug and keeps its traceback.
+    """
     try:
         app()
-    except CokoError as exc:
+    except (CokoError, ValueError, OSError) as exc:
         if _state["debug"]:
             raise
         print(f"error: {exc}", file=sys.stderr)

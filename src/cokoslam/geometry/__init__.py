@@ -1,0 +1,1 @@
+"""Geometry helpers: rigid transforms (numpy) and pinhole projection."""

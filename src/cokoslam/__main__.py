@@ -1,0 +1,5 @@
+"""`python -m cokoslam` is the `coko` command."""
+
+from cokoslam.cli.app import main
+
+main()

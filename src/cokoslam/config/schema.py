@@ -1,0 +1,195 @@
+"""Typed configuration sections (pydantic). The defaults here are the single source of defaults.
+
+Defaults are the reference values of DESIGN §4-§5 (the authors' Replica setting). Shipped YAML files
+in `cokoslam/configs/` override only what differs (Aria, TUM, ICL, and the reduced CPU `synthetic`
+default). Classes and native code never read these objects directly: only `build_<thing>(cfg)`
+factories do, and they pass typed scalars on.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+
+class Section(BaseModel):
+    """Base of every section: unknown keys are errors, assignments are validated."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class DatasetConfig(Section):
+    kind: str = Field("auto", description="dataset loader (replica_multiagent, aria_multiagent, tum, icl, pose_txt, folder) or auto")
+    path: str | None = Field(None, description="dataset folder; the CLI's --dataset overrides it")
+    resize: tuple[int, int] | None = Field(None, description="downscale frames to [width, height] (intrinsics adjusted)")
+    stride: int = Field(1, ge=1, description="use every k-th frame")
+    frame_limit: int | None = Field(None, ge=1, description="use at most this many frames per agent (after stride)")
+    depth_scale: float | None = Field(None, gt=0, description="override the loader's depth scale (raw units per metre)")
+
+
+class AgentConfig(Section):
+    transmission: Literal["rd", "cd", "pcd"] = Field(
+        "rd", description="what a finished submap carries for registration: rendered depth (Gaussians only), camera depth PNG, or point cloud"
+    )
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+
+class TrackingConfig(Section):
+    iterations: int = Field(60, ge=0, description="photometric refinement steps per frame")
+    w_color: float = Field(0.95, ge=0, le=1, description="loss = w*L1(color) + (1-w)*L1(depth)")
+    lr_rotation: float = Field(2e-4, gt=0)
+    lr_translation: float = Field(2e-3, gt=0)
+    odometry: Literal["open3d", "const_speed"] = Field("open3d", description="initial pose: Open3D multi-scale RGB-D odometry, or constant velocity")
+    odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "point_to_plane"
+    odometry_iterations: list[int] = Field(default_factory=lambda: [500, 500, 500], description="per scale, coarse to fine")
+    odometry_depth_max: float = Field(10.0, gt=0)
+    odometry_max_translation: float = Field(0.2, gt=0, description="metres per frame above which odometry counts as failed")
+    init_error_ratio: float = Field(5.0, gt=0, description="iterations are multiplied when the initial loss exceeds this x the running median")
+    extra_iterations_factor: int = Field(2, ge=1)
+    filter_outlier_depth: bool = True
+    outlier_depth_factor: float = Field(50.0, gt=0, description="depth residuals above this x median are masked")
+    alpha_power: float = Field(3.0, ge=0, description="per-pixel loss weight alpha^p (soft alpha)")
+    mask_invalid_depth: bool = Field(False, description="also mask the colour loss where depth is invalid")
+
+
+class MappingConfig(Section):
+    iterations: int = Field(50, ge=0, description="optimisation iterations for a keyframe of an existing submap")
+    new_submap_iterations: int = Field(1000, ge=0, description="iterations for the first keyframe of a new submap")
+    new_submap_points: int = Field(60000, ge=0, description="random pixels seeded for a new submap")
+    new_submap_gradient_points: int = Field(5000, ge=0, description="gradient-weighted pixels seeded for a new submap")
+    seed_alpha_threshold: float = Field(0.6, ge=0, le=1, description="seed where rendered alpha is below this")
+    seed_depth_outlier_factor: float = Field(40.0, gt=0, description="seed where rendered depth is behind by more than this x median error")
+    seed_depth_factor: float = Field(1.005, gt=0, description="back-project seeds slightly behind the surface")
+    init_opacity: float = Field(0.5, gt=0, lt=1)
+    init_scale_factor: float = Field(0.05, gt=0, description="initial isotropic scale = sqrt(factor * mean squared 3-NN distance)")
+    prune_opacity: float = Field(0.1, ge=0, lt=1)
+    ssim_weight: float = Field(0.2, ge=0, le=1, description="rho in (1-rho)*L1 + rho*(1-SSIM)")
+    lambda_color: float = Field(1.0, ge=0)
+    lambda_depth: float = Field(1.0, ge=0)
+    lambda_reg: float = Field(1.0, ge=0)
+    lr_means: float = Field(9.6e-4, gt=0)
+    lr_colors: float = Field(2.5e-3, gt=0)
+    lr_opacities: float = Field(0.05, gt=0)
+    lr_scales: float = Field(6e-3, gt=0)
+    lr_quats: float = Field(1e-3, gt=0)
+
+
+class KeyframingConfig(Section):
+    mode: Literal["feature", "every_n"] = Field("feature", description="feature distance (the paper) or every n-th frame (MAGiC-SLAM baseline)")
+    descriptor: Literal["dinov2", "efficientnet"] = "dinov2"
+    threshold: float = Field(0.02, gt=0, description="alpha: a frame is a keyframe when its cosine distance to every keyframe of the submap is >= this")
+    new_submap_threshold: float = Field(0.05, gt=0, description="new submap when the cosine distance to the submap's first frame exceeds this ...")
+    min_keyframes_per_submap: int = Field(10, ge=1, description="... and the submap holds at least this many keyframes")
+    max_keyframes_per_submap: int = Field(30, ge=1, description="upper bound: a submap never grows beyond this")
+    every_n: int = Field(5, ge=1, description="baseline: keyframe every n-th frame")
+    new_submap_every: int = Field(50, ge=1, description="baseline: new submap every m frames")
+
+    @model_validator(mode="after")
+    def _bounds(self) -> "KeyframingConfig":
+        if self.max_keyframes_per_submap < self.min_keyframes_per_submap:
+            raise ValueError("max_keyframes_per_submap must be >= min_keyframes_per_submap")
+        return self
+
+
+class CompactionConfig(Section):
+    enabled: bool = True
+    delta: float = Field(5e-4, gt=0, description="ADMM penalty parameter")
+    kappa: float = Field(0.95, gt=0, le=1, description="target: keep this fraction of the Gaussians per mapping call")
+    epsilon: float = Field(0.005, ge=0, description="stop when ||a - z||^2 <= epsilon")
+    start: float = Field(0.7, ge=0, le=1, description="window start, fraction of a mapping call's iterations")
+    end: float = Field(0.95, ge=0, le=1, description="window end (zeroed Gaussians removed here)")
+
+    @model_validator(mode="after")
+    def _window(self) -> "CompactionConfig":
+        if self.end <= self.start:
+            raise ValueError("compaction.end must be greater than compaction.start")
+        return self
+
+
+class ServerConfig(Section):
+    loop_rule: Literal["percentile", "nearest"] = Field("percentile", description="the paper's percentile test, or the authors' nearest-neighbour rule")
+    loop_percentile: float = Field(50.0, ge=0, le=100, description="p of the percentile test")
+    loop_nearest_min_cos: float = Field(0.95, ge=-1, le=1, description="nearest rule: cosine above which a loop is proposed")
+    skip_adjacent: bool = Field(True, description="skip the immediately adjacent submaps of the same agent")
+    max_candidates_per_submap: int = Field(3, ge=1)
+
+
+class RegistrationConfig(Section):
+    scene_scale: float = Field(1.0, gt=0, description="metric parameters below are multiplied by this (tuned for Replica = 1)")
+    voxel_size: float = Field(0.02, gt=0)
+    normal_radius: float = Field(0.04, gt=0)
+    fpfh_radius: float = Field(0.10, gt=0)
+    ransac_distance: float = Field(0.03, gt=0)
+    ransac_iterations: int = Field(100_000, ge=1)
+    ransac_confidence: float = Field(0.999, gt=0, lt=1)
+    edge_length_ratio: float = Field(0.9, gt=0, lt=1)
+    icp_distance: float = Field(0.005, gt=0)
+    icp_iterations: int = Field(500, ge=1)
+    min_fitness: float = Field(0.35, ge=0, le=1)
+    max_inlier_rmse: float = Field(0.01, gt=0)
+    rd_min_alpha: float = Field(0.9, ge=0, le=1, description="rendered-depth clouds keep pixels with alpha above this")
+
+
+class PoseGraphConfig(Section):
+    robust_kernel: Literal["cauchy", "geman_mcclure", "huber", "none"] = "cauchy"
+    kernel_scale: float = Field(1.0, gt=0)
+    odometry_sigma_rot: float = Field(0.01, gt=0, description="radians")
+    odometry_sigma_trans: float = Field(0.02, gt=0, description="metres")
+    max_iterations: int = Field(100, ge=1)
+
+
+class MergeConfig(Section):
+    min_opacity: float = Field(0.005, ge=0, lt=1, description="drop Gaussians below this opacity when merging")
+    refine_iterations: int = Field(3000, ge=0)
+    refine_lr_means: float = Field(1.6e-4, gt=0)
+    refine_lr_colors: float = Field(2.5e-3, gt=0)
+    prune_opacity: float = Field(0.005, ge=0, lt=1)
+    use_keyframe_images: bool = Field(False, description="agents also send keyframe images for refinement (counted as bytes)")
+
+
+class TransportConfig(Section):
+    endpoint: str = Field("tcp/127.0.0.1:7447", description="the server's Zenoh endpoint")
+    precision: Literal["fp32", "fp16"] = "fp32"
+    ack_timeout_s: float = Field(5.0, gt=0)
+    heartbeat_s: float = Field(1.0, gt=0)
+    max_message_mb: float = Field(256.0, gt=0)
+    link_rate_mbit: float | None = Field(None, gt=0, description="optional link model: rate limit in Mbit/s")
+    link_loss: float = Field(0.0, ge=0, lt=1, description="optional link model: message loss rate")
+
+
+class RasterConfig(Section):
+    backend: Literal["auto", "cpu", "gsplat", "torch"] = "auto"
+    tile_size: int = Field(16, ge=4, le=64)
+    num_threads: int = Field(0, ge=0, description="0 = all cores")
+    eps2d: float = Field(0.3, ge=0, description="screen-space low-pass (pixels^2)")
+
+
+class CokoConfig(Section):
+    """The whole resolved configuration of a run."""
+
+    name: str = "default"
+    seed: int = 0
+    agents: list[int] | None = Field(None, description="which agents of the dataset to run (default: all)")
+    dataset: DatasetConfig = Field(default_factory=DatasetConfig)
+    agent: AgentConfig = Field(default_factory=AgentConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    mapping: MappingConfig = Field(default_factory=MappingConfig)
+    keyframing: KeyframingConfig = Field(default_factory=KeyframingConfig)
+    compaction: CompactionConfig = Field(default_factory=CompactionConfig)
+    server: ServerConfig = Field(default_factory=ServerConfig)
+    registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
+    pose_graph: PoseGraphConfig = Field(default_factory=PoseGraphConfig)
+    merge: MergeConfig = Field(default_factory=MergeConfig)
+    transport: TransportConfig = Field(default_factory=TransportConfig)
+    raster: RasterConfig = Field(default_factory=RasterConfig)
+
+    @field_validator("agents")
+    @classmethod
+    def _unique_agents(cls, v: list[int] | None) -> list[int] | None:
+        if v is not None:
+            if not v:
+                raise ValueError("agents must not be empty (use null for all agents)")
+            if len(set(v)) != len(v) or min(v) < 0:
+                raise ValueError("agents must be distinct non-negative ids")
+        return v
