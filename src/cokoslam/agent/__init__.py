@@ -1,0 +1,1 @@
+"""The agent: tracking, keyframing, mapping, compaction and submap finalisation (DESIGN §4)."""
