@@ -42,8 +42,12 @@ test-cpp: $(VENV)/.system-deps
 	cmake --build build/cpp > /dev/null
 	ctest --test-dir build/cpp --output-on-failure
 
+# Until the multi-agent pipeline lands (`coko demo`), the demo runs what exists end to end:
+# a synthetic 2-agent scene (reused when it exists) and its dataset summary.
+DEMO_DIR ?= out/demo_scene
 demo: setup
-	$(COKO) demo
+	$(COKO) synth $(DEMO_DIR) --agents 2 --frames 300 --size 320x240 --seed 0 --reuse
+	$(COKO) dataset info $(DEMO_DIR)
 
 bench: setup
 	$(COKO) bench raster

@@ -1,0 +1,1 @@
+"""Messages between agents and server, their wire format (safetensors + JSON header), and transports."""
