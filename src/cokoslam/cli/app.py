@@ -89,15 +89,32 @@ def dataset_info(
     path: Annotated[Path, typer.Argument(help="Dataset folder.")],
     kind: Annotated[str, typer.Option(help="Loader name, or auto to detect it.")] = "auto",
     resize: Annotated[Optional[str], typer.Option(help="Downscale to WIDTHxHEIGHT.")] = None,
+    stride: Annotated[int, typer.Option(min=1, help="Use every k-th frame.")] = 1,
+    frame_limit: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per agent.")] = None,
+    depth_scale: Annotated[Optional[float], typer.Option(help="Raw depth units per metre (overrides the loader's).")] = None,
+    intrinsics: Annotated[Optional[str], typer.Option(help="fx,fy,cx,cy for folders that ship none.")] = None,
 ) -> None:
     """Summarise a dataset: agents, frames, intrinsics, depth range, ground truth.
 
-    Example: coko dataset info ../shared/data/icl_livingroom1_micro
+    Example: coko dataset info ../shared/data/icl_livingroom1_micro --resize 160x120
     """
     from cokoslam.datasets import describe, load_dataset
 
-    ds = load_dataset(kind, path, resize=_parse_size(resize) if resize else None)
+    ds = load_dataset(kind, path, resize=resize, stride=stride, frame_limit=frame_limit, **_loader_kwargs(depth_scale, intrinsics))
     typer.echo(describe(ds))
+
+
+def _loader_kwargs(depth_scale: float | None, intrinsics: str | None) -> dict:
+    kwargs: dict = {}
+    if depth_scale is not None:
+        kwargs["depth_scale"] = depth_scale
+    if intrinsics is not None:
+        try:
+            fx, fy, cx, cy = (float(v) for v in intrinsics.split(","))
+        except ValueError:
+            raise typer.BadParameter(f"--intrinsics expects fx,fy,cx,cy, got {intrinsics!r}") from None
+        kwargs.update(fx=fx, fy=fy, cx=cx, cy=cy)
+    return kwargs
 
 
 @config_app.command("dump")
