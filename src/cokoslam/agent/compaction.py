@@ -115,6 +115,11 @@ class GaussianSPA:
             raise RuntimeError("GaussianSPA.zero_mask() before begin()")
         return self.z == 0
 
+    def finish(self) -> None:
+        """End the window: no more penalty or updates until the next `begin`."""
+        self.z = None
+        self.lam = None
+
     def keep_rows(self, keep: torch.Tensor) -> None:
         """Follow a removal of Gaussians made elsewhere (e.g. opacity pruning) inside the window."""
         if self.z is not None:

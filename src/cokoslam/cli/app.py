@@ -60,6 +60,46 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 
 @app.command()
+def run(
+    config: Annotated[str, typer.Argument(help="Shipped config name (e.g. synthetic) or YAML path.")],
+    dataset: Annotated[Optional[Path], typer.Option(help="Dataset folder (overrides dataset.path).")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/<config>-<time>).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
+) -> None:
+    """Run the agents of a dataset and evaluate them against ground truth.
+
+    Until the server lands, agents run one after another in this process and write their encoded
+    submaps, trajectories, keyframes and timings into the run folder.
+
+    Example: coko run synthetic --dataset out/demo_scene --set agents=[0]
+    """
+    import time
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from cokoslam.agent.run import run_agents_locally
+    from cokoslam.config import load_config
+
+    overrides = list(set_ or [])
+    if dataset is not None:
+        overrides.append(f"dataset.path={dataset}")
+    cfg = load_config(config, overrides)
+    out = out or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    rows = run_agents_locally(cfg, out)
+    table = Table(title=f"{cfg.name}: {out}")
+    for col in ("agent", "frames", "keyframes", "submaps", "Gaussians", "MB sent", "ATE [cm]", "PSNR [dB]", "SSIM", "depth L1 [cm]", "fps"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        m = r["render"]
+        fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+        table.add_row(str(r["agent"]), str(r["frames"]), str(r["keyframes"]), str(r["submaps"]), str(r["gaussians_sent"]),
+                      f"{r['bytes_sent'] / 1e6:.2f}", fmt(r["ate_rmse_cm"], ".2f"), fmt(m["psnr"], ".2f"), fmt(m["ssim"], ".3f"),
+                      fmt(m["depth_l1_cm"], ".2f"), f"{r['fps']:.2f}")
+    Console(width=160).print(table)
+
+
+@app.command()
 def synth(
     out: Annotated[Path, typer.Argument(help="Output folder (ReplicaMultiagent layout).")],
     agents: Annotated[int, typer.Option(help="Number of agents.")] = 2,

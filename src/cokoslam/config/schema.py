@@ -73,6 +73,7 @@ class MappingConfig(Section):
     lr_opacities: float = Field(0.05, gt=0)
     lr_scales: float = Field(6e-3, gt=0)
     lr_quats: float = Field(1e-3, gt=0)
+    keyframes_per_iteration: int = Field(0, ge=0, description="keyframes rendered per step: the current one plus random others; 0 = all (the reference)")
 
 
 class KeyframingConfig(Section):

@@ -1,0 +1,180 @@
+"""The Agent: tracks every frame, selects keyframes, maps submaps, and emits finished submaps.
+
+Per frame: descriptor (cached) -> pose (odometry + photometric refinement against the current
+submap; the first frame is the origin) -> keyframe decision -> on a new submap, finalise the old
+one and hand its message to `emit` -> map the keyframe. `finish()` finalises the last submap.
+Nothing here reads ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from cokoslam.agent.keyframer import Keyframer
+from cokoslam.agent.mapper import CompactionParams, Keyframe, Mapper, MapperParams
+from cokoslam.agent.odometry import RGBDOdometry
+from cokoslam.agent.rendering import RenderConfig
+from cokoslam.agent.submap import Submap, finalize_submap
+from cokoslam.agent.tracker import Tracker, TrackerParams
+from cokoslam.config.schema import CokoConfig
+from cokoslam.gaussians.model import GaussianModel, LearningRates
+from cokoslam.rasterizer import RasterSettings
+from cokoslam.transport.messages import SubmapMessage
+from cokoslam.types import Intrinsics, RGBDFrame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameRecord:
+    frame_index: int
+    T_wc: np.ndarray
+    decision: str
+    submap_id: int
+    init_source: str
+    distance_to_keyframes: float
+    distance_to_anchor: float
+
+
+@dataclass
+class StageTimer:
+    seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    calls: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+    def add(self, stage: str, dt: float) -> None:
+        self.seconds[stage] += dt
+        self.calls[stage] += 1
+
+    def as_dict(self) -> dict[str, dict[str, float]]:
+        return {k: {"seconds": round(v, 4), "calls": self.calls[k]} for k, v in self.seconds.items()}
+
+
+class Agent:
+    def __init__(
+        self,
+        agent_id: int,
+        run_id: str,
+        intrinsics: Intrinsics,
+        tracker: Tracker,
+        mapper: Mapper,
+        keyframer: Keyframer,
+        descriptor: Callable[[np.ndarray], np.ndarray],
+        mode: str,
+        render_cfg: RenderConfig,
+        emit: Callable[[SubmapMessage], None],
+        needs_every_descriptor: bool,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.agent_id = agent_id
+        self.run_id = run_id
+        self.intr = intrinsics
+        self.tracker = tracker
+        self.mapper = mapper
+        self.keyframer = keyframer
+        self.descriptor = descriptor
+        self.mode = mode
+        self.render_cfg = render_cfg
+        self.emit = emit
+        self.needs_every_descriptor = needs_every_descriptor
+        self.dtype = dtype
+        self.poses: list[np.ndarray] = []
+        self.records: list[FrameRecord] = []
+        self.submap: Submap | None = None
+        self.n_submaps = 0
+        self.timer = StageTimer()
+        self._prev_frame: RGBDFrame | None = None
+
+    def _timed(self, stage: str, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        self.timer.add(stage, time.perf_counter() - t0)
+        return out
+
+    def process(self, frame: RGBDFrame) -> FrameRecord:
+        feature = self._timed("descriptor", self.descriptor, frame.rgb) if self.needs_every_descriptor else None
+        init_source = "origin"
+        if self._prev_frame is None:
+            T_wc = np.eye(4)
+        else:
+            res = self._timed("tracking", self.tracker.track, self.submap.model, self.poses, self._prev_frame, frame)
+            T_wc, init_source = res.T_wc, res.init_source
+        self.poses.append(T_wc)
+        decision = self.keyframer.decide(frame.index, feature)
+        if decision.decision != "skip" and feature is None:
+            feature = self._timed("descriptor", self.descriptor, frame.rgb)
+        if decision.decision == "new_submap":
+            if self.submap is not None:
+                self._timed("finalize", self._finalize, T_wc)
+            self.submap = Submap(self.n_submaps, GaussianModel(dtype=self.dtype))
+            self.n_submaps += 1
+        if decision.decision != "skip":
+            kf = Keyframe(
+                frame.index,
+                torch.as_tensor(frame.rgb, dtype=self.dtype) / 255.0,
+                torch.as_tensor(frame.depth, dtype=self.dtype),
+                T_wc,
+                feature,
+            )
+            self.submap.keyframes.append(kf)
+            self._timed("mapping", self.mapper.map, self.submap.model, self.submap.keyframes, decision.decision == "new_submap")
+        self.keyframer.accept(frame.index, feature, decision.decision)
+        self._prev_frame = frame
+        record = FrameRecord(frame.index, T_wc, decision.decision, self.submap.submap_id, init_source, decision.distance_to_keyframes, decision.distance_to_anchor)
+        self.records.append(record)
+        return record
+
+    def _finalize(self, next_anchor_pose: np.ndarray | None) -> None:
+        msg = finalize_submap(self.submap, self.mode, self.run_id, self.agent_id, self.intr, self.render_cfg, next_anchor_pose)
+        self.emit(msg)
+
+    def finish(self) -> None:
+        """Finalise and emit the last submap."""
+        if self.submap is not None and self.submap.keyframes:
+            self._timed("finalize", self._finalize, None)
+
+
+def tracker_params(cfg: CokoConfig) -> TrackerParams:
+    t = cfg.tracking
+    return TrackerParams(t.iterations, t.w_color, t.lr_rotation, t.lr_translation, t.init_error_ratio, t.extra_iterations_factor,
+                         t.filter_outlier_depth, t.outlier_depth_factor, t.alpha_power, t.mask_invalid_depth)
+
+
+def mapper_params(cfg: CokoConfig) -> MapperParams:
+    m = cfg.mapping
+    lr = LearningRates(means=m.lr_means, quats=m.lr_quats, log_scales=m.lr_scales, opacity_logits=m.lr_opacities, f_dc=m.lr_colors)
+    return MapperParams(m.iterations, m.new_submap_iterations, m.new_submap_points, m.new_submap_gradient_points, m.seed_alpha_threshold,
+                        m.seed_depth_outlier_factor, m.seed_depth_factor, m.init_opacity, m.init_scale_factor, m.prune_opacity,
+                        m.ssim_weight, m.lambda_color, m.lambda_depth, m.lambda_reg, lr, m.keyframes_per_iteration)
+
+
+def render_config(cfg: CokoConfig) -> RenderConfig:
+    r = cfg.raster
+    return RenderConfig(backend=r.backend, settings=RasterSettings(tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d))
+
+
+def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrinsics, emit: Callable[[SubmapMessage], None], descriptor=None) -> Agent:
+    """The factory: the only place that reads the config for an agent."""
+    from cokoslam.features import build_descriptor
+
+    rcfg = render_config(cfg)
+    t = cfg.tracking
+    odometry = None
+    if t.odometry == "open3d":
+        odometry = RGBDOdometry(intrinsics.K, t.odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
+    tracker = Tracker(tracker_params(cfg), intrinsics, odometry, rcfg)
+    c = cfg.compaction
+    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end) if c.enabled else None
+    mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction, seed=cfg.seed + 1000 * agent_id)
+    k = cfg.keyframing
+    keyframer = Keyframer(k.mode, k.threshold, k.new_submap_threshold, k.min_keyframes_per_submap, k.max_keyframes_per_submap, k.every_n, k.new_submap_every)
+    if descriptor is None:
+        descriptor = build_descriptor(k.descriptor)
+    return Agent(agent_id, run_id, intrinsics, tracker, mapper, keyframer, descriptor, cfg.agent.transmission, rcfg, emit,
+                 needs_every_descriptor=(k.mode == "feature"))

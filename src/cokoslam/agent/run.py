@@ -1,0 +1,151 @@
+"""Run agents over a dataset in this process and write their outputs (the single-agent harness).
+
+Run folder (per agent):  agent_<id>/submaps/submap_<k>.coko  (the encoded wire messages),
+agent_<id>/trajectory.tum (estimated camera-to-world of every frame, agent frame, TUM xyzw),
+agent_<id>/keyframes.json, agent_<id>/timings.json; plus config.yaml at the top.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from cokoslam.agent.agent import Agent, build_agent
+from cokoslam.config.schema import CokoConfig
+from cokoslam.datasets.base import RGBDDataset
+from cokoslam.geometry.se3 import rotmat_to_quat_wxyz
+from cokoslam.transport.messages import SubmapMessage
+from cokoslam.transport.wire import encode, split_sizes
+
+log = logging.getLogger(__name__)
+
+
+def write_tum(path: Path, timestamps: list[float], poses: list[np.ndarray]) -> None:
+    """TUM trajectory: `timestamp tx ty tz qx qy qz qw` (xyzw on disk, as evo expects)."""
+    lines = []
+    for ts, T in zip(timestamps, poses):
+        w, x, y, z = rotmat_to_quat_wxyz(T[:3, :3])
+        tx, ty, tz = T[:3, 3]
+        lines.append(f"{ts:.6f} {tx:.9f} {ty:.9f} {tz:.9f} {x:.9f} {y:.9f} {z:.9f} {w:.9f}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+@dataclass
+class AgentRunResult:
+    agent_id: int
+    frames: int
+    keyframes: int
+    submaps: int
+    gaussians_sent: int
+    bytes_sent: int
+    seconds: float
+    folder: Path
+
+
+class SubmapWriter:
+    """Encodes each finished submap with the real wire encoder and stores it; counts the bytes."""
+
+    def __init__(self, folder: Path, precision: str) -> None:
+        self.folder = folder
+        self.precision = precision
+        self.bytes = {"payload": 0, "framing": 0}
+        self.gaussians = 0
+        self.messages: list[SubmapMessage] = []
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, msg: SubmapMessage) -> None:
+        data = encode(msg, self.precision)
+        framing, payload = split_sizes(data)
+        self.bytes["framing"] += framing
+        self.bytes["payload"] += payload
+        self.gaussians += msg.n_gaussians
+        self.messages.append(msg)
+        write_atomic(self.folder / f"submap_{msg.submap_id:04d}.coko", data)
+        log.info("agent %d: submap %d, %d Gaussians, %d keyframes, %.2f MB", msg.agent_id, msg.submap_id, msg.n_gaussians, len(msg.keyframe_ids), len(data) / 1e6)
+
+
+def run_agent(cfg: CokoConfig, seq: RGBDDataset, agent_id: int, out_dir: Path, run_id: str, progress: bool = True, descriptor=None) -> tuple[AgentRunResult, Agent, SubmapWriter]:
+    """Run one agent over its whole sequence and write its folder under `out_dir`."""
+    folder = out_dir / f"agent_{agent_id}"
+    writer = SubmapWriter(folder / "submaps", cfg.transport.precision)
+    agent = build_agent(cfg, agent_id, run_id, seq.intrinsics, writer, descriptor=descriptor)
+    t0 = time.perf_counter()
+    bar = tqdm(range(len(seq)), desc=f"agent {agent_id}", unit="frame", disable=not progress, dynamic_ncols=True)
+    for i in bar:
+        rec = agent.process(seq[i])
+        bar.set_postfix(submap=rec.submap_id, kf=sum(r.decision != "skip" for r in agent.records), G=len(agent.submap.model))
+    agent.finish()
+    seconds = time.perf_counter() - t0
+
+    timestamps = [float(seq.timestamps[i]) if seq.timestamps is not None else float(i) for i in range(len(seq))]
+    write_tum(folder / "trajectory.tum", timestamps, agent.poses)
+    keyframes = [
+        {"frame": r.frame_index, "submap": r.submap_id, "decision": r.decision, "init": r.init_source,
+         "distance_to_keyframes": None if np.isnan(r.distance_to_keyframes) else round(r.distance_to_keyframes, 5),
+         "distance_to_anchor": None if np.isnan(r.distance_to_anchor) else round(r.distance_to_anchor, 5)}
+        for r in agent.records if r.decision != "skip"
+    ]
+    (folder / "keyframes.json").write_text(json.dumps(keyframes, indent=1))
+    timings = {"total_s": round(seconds, 3), "frames": len(seq), "fps": round(len(seq) / seconds, 3), "stages": agent.timer.as_dict()}
+    (folder / "timings.json").write_text(json.dumps(timings, indent=1))
+    result = AgentRunResult(agent_id, len(seq), len(keyframes), agent.n_submaps, writer.gaussians, writer.bytes["payload"] + writer.bytes["framing"], seconds, folder)
+    return result, agent, writer
+
+
+def load_configured_dataset(cfg: CokoConfig):
+    """The dataset the config names (dataset.path must be set; the CLI's --dataset sets it)."""
+    from cokoslam.datasets import load_dataset
+
+    if cfg.dataset.path is None:
+        raise ValueError("no dataset: pass --dataset PATH or set dataset.path in the config")
+    kwargs = {} if cfg.dataset.depth_scale is None else {"depth_scale": cfg.dataset.depth_scale}
+    return load_dataset(cfg.dataset.kind, cfg.dataset.path, resize=cfg.dataset.resize, stride=cfg.dataset.stride,
+                        frame_limit=cfg.dataset.frame_limit, **kwargs)
+
+
+def run_agents_locally(cfg: CokoConfig, out_dir: Path, progress: bool = True) -> list[dict]:
+    """Run the configured agents one after another in this process; evaluate each against its
+    ground truth (offline, after the run) and write agent_<id>/eval.json. Returns summary rows."""
+    from cokoslam.agent.agent import render_config
+    from cokoslam.config.loader import dump_config
+    from cokoslam.evaluation.agent_eval import submap_render_metrics, trajectory_ate_cm
+
+    ds = load_configured_dataset(cfg)
+    ids = cfg.agents if cfg.agents is not None else sorted(ds.agents)
+    missing = [i for i in ids if i not in ds.agents]
+    if missing:
+        raise ValueError(f"agents {missing} not in the dataset (it has {sorted(ds.agents)})")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out_dir / "config.yaml")
+    run_id = out_dir.name
+    rows = []
+    for agent_id in ids:
+        seq = ds.agents[agent_id]
+        result, agent, writer = run_agent(cfg, seq, agent_id, out_dir, run_id, progress=progress)
+        metrics = submap_render_metrics(writer.messages, seq, render_config(cfg))
+        row = {
+            "agent": agent_id, "frames": result.frames, "keyframes": result.keyframes, "submaps": result.submaps,
+            "gaussians_sent": result.gaussians_sent, "bytes_sent": result.bytes_sent,
+            "ate_rmse_cm": trajectory_ate_cm(agent.poses, seq), "render": metrics.to_dict(),
+            "seconds": round(result.seconds, 2), "fps": round(result.frames / result.seconds, 3),
+        }
+        (result.folder / "eval.json").write_text(json.dumps(row, indent=1))
+        rows.append(row)
+    (out_dir / "agents.json").write_text(json.dumps(rows, indent=1))
+    return rows

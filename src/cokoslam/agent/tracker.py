@@ -1,0 +1,151 @@
+"""Per-frame camera tracking (DESIGN §4): odometry initialisation, then photometric refinement.
+
+The refinement optimises a small rigid correction D (quaternion + translation, Adam) applied in
+the initial camera frame, against the current submap with its Gaussians frozen: the Gaussians are
+moved into the initial camera frame once (no gradients for them), then every step transforms them
+by D and renders with an identity viewmat, so autograd only flows into D. Loss per pixel:
+    alpha^p * ( w * |rgb - rgb_gt|_1  +  (1 - w) * |depth - depth_gt| )
+with depth terms only where the measured depth is valid and not an outlier. The pose with the
+lowest loss seen is kept. No ground truth is read here.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cokoslam.agent.odometry import RGBDOdometry, constant_velocity
+from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.geometry.se3 import invert
+from cokoslam.geometry.torch_ops import pose_from_quat_trans, transform_gaussians
+from cokoslam.gaussians.model import GaussianModel
+from cokoslam.types import Intrinsics
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    iterations: int
+    w_color: float
+    lr_rotation: float
+    lr_translation: float
+    init_error_ratio: float
+    extra_iterations_factor: int
+    filter_outlier_depth: bool
+    outlier_depth_factor: float
+    alpha_power: float
+    mask_invalid_depth: bool
+
+
+@dataclass(frozen=True)
+class TrackingResult:
+    T_wc: np.ndarray  # [4, 4]
+    init_source: str  # "odometry" | "constant_velocity" | "identity"
+    initial_loss: float
+    final_loss: float
+    iterations: int
+
+
+class Tracker:
+    def __init__(self, params: TrackerParams, intrinsics: Intrinsics, odometry: RGBDOdometry | None, render_cfg: RenderConfig) -> None:
+        self.p = params
+        self.intr = intrinsics
+        self.odometry = odometry
+        self.render_cfg = render_cfg
+        self._recent_losses: deque[float] = deque(maxlen=20)
+
+    def initial_pose(self, poses: list[np.ndarray], prev_frame, frame) -> tuple[np.ndarray, str]:
+        """Odometry from the previous frame; constant velocity when it fails (or is off)."""
+        if self.odometry is not None:
+            res = self.odometry.estimate(prev_frame.rgb, prev_frame.depth, frame.rgb, frame.depth)
+            if res.ok:
+                return poses[-1] @ res.T_prev_cur, "odometry"
+            log.debug("frame %d: odometry failed (%s); constant velocity", frame.index, res.reason)
+        if len(poses) >= 2:
+            return constant_velocity(poses[-2], poses[-1]), "constant_velocity"
+        return poses[-1].copy(), "identity"
+
+    def _loss(self, model_cam: tuple, q: torch.Tensor, t: torch.Tensor, gt_rgb, gt_depth, depth_valid) -> torch.Tensor:
+        means0, quats0, scales, opac, colors = model_cam
+        D = pose_from_quat_trans(q, t)
+        means, quats = means0 @ D[:3, :3].T + D[:3, 3], _rotate_quats(q, quats0)
+        out = render_gaussians(means, quats, scales, opac, colors, self.intr, torch.eye(4, dtype=means.dtype), self.render_cfg)
+        weight = out.alpha.detach() ** self.p.alpha_power if self.p.alpha_power > 0 else torch.ones_like(out.alpha)
+        color_err = (out.rgb - gt_rgb).abs().sum(-1)
+        depth_err = (out.depth - gt_depth).abs()
+        dmask = depth_valid
+        if self.p.filter_outlier_depth and bool(dmask.any()):
+            med = depth_err[dmask].detach().median()
+            dmask = dmask & (depth_err.detach() < self.p.outlier_depth_factor * med.clamp_min(1e-6))
+        cmask = depth_valid if self.p.mask_invalid_depth else torch.ones_like(depth_valid)
+        n = float(gt_depth.numel())
+        color = (weight * color_err * cmask).sum() / n
+        depth = (weight * depth_err * dmask).sum() / n
+        return self.p.w_color * color + (1.0 - self.p.w_color) * depth
+
+    def refine(self, model: GaussianModel, T_init: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float, float, int]:
+        """Photometric refinement of T_init against `model`; returns (T_wc, initial loss, best loss, iterations)."""
+        dtype = model.dtype
+        viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype)
+        with torch.no_grad():
+            means0, quats0 = transform_gaussians(viewmat0, model.means.detach(), model.quats.detach())
+            frozen = (means0, quats0, model.scales.detach(), model.opacities.detach(), model.colors.detach())
+        gt_rgb = torch.as_tensor(rgb, dtype=dtype) / 255.0
+        gt_depth = torch.as_tensor(depth, dtype=dtype)
+        depth_valid = gt_depth > 0
+        q = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=dtype, requires_grad=True)
+        t = torch.zeros(3, dtype=dtype, requires_grad=True)
+        opt = torch.optim.Adam([{"params": [q], "lr": self.p.lr_rotation}, {"params": [t], "lr": self.p.lr_translation}])
+
+        iterations = self.p.iterations
+        best = (float("inf"), q.detach().clone(), t.detach().clone())
+        initial = float("nan")
+        it = 0
+        while it < iterations:
+            opt.zero_grad(set_to_none=True)
+            loss = self._loss(frozen, q, t, gt_rgb, gt_depth, depth_valid)
+            value = float(loss.detach())
+            if it == 0:
+                initial = value
+                if self._recent_losses and value > self.p.init_error_ratio * float(np.median(self._recent_losses)):
+                    iterations = self.p.iterations * self.p.extra_iterations_factor  # unusually bad start
+            if value < best[0]:
+                best = (value, q.detach().clone(), t.detach().clone())
+            loss.backward()
+            opt.step()
+            it += 1
+        if iterations == 0:
+            return T_init, float("nan"), float("nan"), 0
+        self._recent_losses.append(best[0])
+        D = pose_from_quat_trans(best[1], best[2]).detach().numpy().astype(np.float64)
+        D[:3, :3] = _orthonormalise(D[:3, :3])
+        T_wc = invert(D @ viewmat0.numpy().astype(np.float64))
+        return T_wc, initial, best[0], it
+
+    def track(self, model: GaussianModel, poses: list[np.ndarray], prev_frame, frame) -> TrackingResult:
+        T_init, source = self.initial_pose(poses, prev_frame, frame)
+        if len(model) == 0:
+            return TrackingResult(T_init, source, float("nan"), float("nan"), 0)
+        T_wc, initial, final, iters = self.refine(model, T_init, frame.rgb, frame.depth)
+        return TrackingResult(T_wc, source, initial, final, iters)
+
+
+def _rotate_quats(q: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
+    from cokoslam.geometry.torch_ops import quat_multiply
+
+    qn = q / q.norm()
+    return quat_multiply(qn.expand_as(quats), quats)
+
+
+def _orthonormalise(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    return R
