@@ -65,7 +65,7 @@ class Agent:
         tracker: Tracker,
         mapper: Mapper,
         keyframer: Keyframer,
-        descriptor: Callable[[np.ndarray], np.ndarray],
+        descriptor: Callable[[np.ndarray, tuple[int, int]], np.ndarray],
         mode: str,
         render_cfg: RenderConfig,
         emit: Callable[[SubmapMessage], None],
@@ -91,14 +91,15 @@ class Agent:
         self.timer = StageTimer()
         self._prev_frame: RGBDFrame | None = None
 
-    def _timed(self, stage: str, fn, *args):
+    def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
-        out = fn(*args)
+        out = fn(*args, **kwargs)
         self.timer.add(stage, time.perf_counter() - t0)
         return out
 
     def process(self, frame: RGBDFrame) -> FrameRecord:
-        feature = self._timed("descriptor", self.descriptor, frame.rgb) if self.needs_every_descriptor else None
+        key = (self.agent_id, frame.index)
+        feature = self._timed("descriptor", self.descriptor, frame.rgb, key=key) if self.needs_every_descriptor else None
         init_source = "origin"
         if self._prev_frame is None:
             T_wc = np.eye(4)
@@ -108,7 +109,7 @@ class Agent:
         self.poses.append(T_wc)
         decision = self.keyframer.decide(frame.index, feature)
         if decision.decision != "skip" and feature is None:
-            feature = self._timed("descriptor", self.descriptor, frame.rgb)
+            feature = self._timed("descriptor", self.descriptor, frame.rgb, key=key)
         if decision.decision == "new_submap":
             if self.submap is not None:
                 self._timed("finalize", self._finalize, T_wc)
@@ -173,7 +174,12 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end) if c.enabled else None
     mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction, seed=cfg.seed + 1000 * agent_id)
     k = cfg.keyframing
-    keyframer = Keyframer(k.mode, k.threshold, k.new_submap_threshold, k.min_keyframes_per_submap, k.max_keyframes_per_submap, k.every_n, k.new_submap_every)
+    from cokoslam.features.descriptors import CALIBRATED_THRESHOLDS
+
+    alpha, beta = CALIBRATED_THRESHOLDS[k.descriptor]
+    alpha = alpha if k.threshold is None else k.threshold
+    beta = beta if k.new_submap_threshold is None else k.new_submap_threshold
+    keyframer = Keyframer(k.mode, alpha, beta, k.min_keyframes_per_submap, k.max_keyframes_per_submap, k.every_n, k.new_submap_every)
     if descriptor is None:
         descriptor = build_descriptor(k.descriptor)
     return Agent(agent_id, run_id, intrinsics, tracker, mapper, keyframer, descriptor, cfg.agent.transmission, rcfg, emit,

@@ -79,8 +79,8 @@ class MappingConfig(Section):
 class KeyframingConfig(Section):
     mode: Literal["feature", "every_n"] = Field("feature", description="feature distance (the paper) or every n-th frame (MAGiC-SLAM baseline)")
     descriptor: Literal["dinov2", "efficientnet"] = "dinov2"
-    threshold: float = Field(0.02, gt=0, description="alpha: a frame is a keyframe when its cosine distance to every keyframe of the submap is >= this")
-    new_submap_threshold: float = Field(0.05, gt=0, description="new submap when the cosine distance to the submap's first frame exceeds this ...")
+    threshold: float | None = Field(None, gt=0, description="alpha: a frame is a keyframe when its cosine distance to every keyframe of the submap is >= this (null: the descriptor's calibrated value, docs/descriptors.md)")
+    new_submap_threshold: float | None = Field(None, gt=0, description="new submap when the cosine distance to the submap's first frame exceeds this ... (null: calibrated)")
     min_keyframes_per_submap: int = Field(10, ge=1, description="... and the submap holds at least this many keyframes")
     max_keyframes_per_submap: int = Field(30, ge=1, description="upper bound: a submap never grows beyond this")
     every_n: int = Field(5, ge=1, description="baseline: keyframe every n-th frame")
