@@ -1,0 +1,1 @@
+"""The server: loop detection, registration without initial poses, robust pose graph, merge (DESIGN §5)."""

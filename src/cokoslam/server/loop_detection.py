@@ -1,0 +1,82 @@
+"""Loop candidates between submaps from keyframe descriptors (paper §3.3, DESIGN §5).
+
+Percentile rule (the paper): for keyframe k of submap S, s_self(k) is the p-th percentile of its
+cosine similarities to the *other* keyframes of S, and s_cross(k) the p-th percentile of its
+similarities to the keyframes of submap T. The pair (S, T) is a loop candidate when
+s_cross(k) > s_self(k) for at least one keyframe k: T looks at least as much like k as k's own
+submap does. Candidates are ranked by the largest margin s_cross - s_self.
+
+Nearest rule (the authors' code): one descriptor per submap (its first keyframe), a candidate when
+the cosine similarity exceeds a threshold.
+
+Immediately adjacent submaps of the same agent are skipped: odometry links them already.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SubmapDescriptors:
+    agent_id: int
+    submap_id: int
+    features: np.ndarray  # [K, D] unit rows
+
+
+@dataclass(frozen=True)
+class LoopCandidate:
+    source: tuple[int, int]  # (agent, submap) of the new submap
+    target: tuple[int, int]
+    score: float  # percentile rule: max margin; nearest rule: cosine similarity
+    votes: int  # keyframes of the source for which the rule fired
+
+
+def percentile_margins(S: np.ndarray, T: np.ndarray, p: float) -> np.ndarray:
+    """[K_S] margins s_cross(k) - s_self(k); NaN for every k when S has a single keyframe."""
+    if len(S) < 2:
+        return np.full(len(S), np.nan)
+    self_sim = S @ S.T  # [K_S, K_S]
+    off = ~np.eye(len(S), dtype=bool)
+    s_self = np.array([np.percentile(self_sim[k][off[k]], p) for k in range(len(S))])
+    s_cross = np.percentile(S @ T.T, p, axis=1)
+    return s_cross - s_self
+
+
+def adjacent(a: SubmapDescriptors, b: SubmapDescriptors) -> bool:
+    return a.agent_id == b.agent_id and abs(a.submap_id - b.submap_id) <= 1
+
+
+def detect_loops(
+    new: SubmapDescriptors,
+    stored: list[SubmapDescriptors],
+    rule: Literal["percentile", "nearest"] = "percentile",
+    percentile: float = 50.0,
+    nearest_min_cos: float = 0.95,
+    skip_adjacent: bool = True,
+    max_candidates: int = 3,
+) -> list[LoopCandidate]:
+    """Candidates for `new` against every stored submap, best first."""
+    out = []
+    for other in stored:
+        if (other.agent_id, other.submap_id) == (new.agent_id, new.submap_id):
+            continue
+        if skip_adjacent and adjacent(new, other):
+            continue
+        if rule == "nearest":
+            cos = float(new.features[0] @ other.features[0])
+            if cos > nearest_min_cos:
+                out.append(LoopCandidate((new.agent_id, new.submap_id), (other.agent_id, other.submap_id), cos, 1))
+            continue
+        # Both directions: a submap with a single keyframe has no s_self, the other side may.
+        m1 = percentile_margins(new.features, other.features, percentile)
+        m2 = percentile_margins(other.features, new.features, percentile)
+        margins = np.concatenate([m1[np.isfinite(m1)], m2[np.isfinite(m2)]])
+        votes = int((margins > 0).sum())
+        if votes:
+            out.append(LoopCandidate((new.agent_id, new.submap_id), (other.agent_id, other.submap_id), float(margins.max()), votes))
+    out.sort(key=lambda c: -c.score)
+    return out[:max_candidates]

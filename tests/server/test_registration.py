@@ -1,0 +1,92 @@
+"""Registration with no initial guess on a real depth frame, moved by a large unknown transform."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cokoslam.geometry.se3 import rotation_angle_deg
+from cokoslam.server.registration import RegistrationParams, register
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def backproject(depth, fx, fy, cx, cy):
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u]
+    return np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], 1)
+
+
+def room_cloud(rng):
+    """A synthetic corner of a room with boxes: planes at different orientations give FPFH structure."""
+    pts = []
+    for _ in range(3000):
+        pts.append([rng.uniform(0, 3), rng.uniform(0, 3), 0.0])  # floor
+        pts.append([0.0, rng.uniform(0, 3), rng.uniform(0, 2.5)])  # wall x=0
+        pts.append([rng.uniform(0, 3), 0.0, rng.uniform(0, 2.5)])  # wall y=0
+    for cx, cy, s in [(1.0, 1.2, 0.5), (2.0, 0.6, 0.3), (0.6, 2.2, 0.4)]:
+        for _ in range(800):
+            face = rng.integers(0, 5)
+            a, b = rng.uniform(-s / 2, s / 2, 2)
+            p = {0: [a, b, s], 1: [s / 2, a, b + s / 2], 2: [-s / 2, a, b + s / 2], 3: [a, s / 2, b + s / 2], 4: [a, -s / 2, b + s / 2]}[face]
+            pts.append([cx + p[0], cy + p[1], p[2]])
+    return np.array(pts)
+
+
+def big_transform():
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [120, 10, -5], degrees=True).as_matrix()
+    T[:3, 3] = [2.0, -1.0, 0.5]
+    return T
+
+
+def test_recovers_large_transform_on_synthetic_room():
+    rng = np.random.default_rng(0)
+    target = room_cloud(rng)
+    T_true = big_transform()
+    source = (target - T_true[:3, 3]) @ T_true[:3, :3]  # p_target = T p_source
+    source += rng.normal(scale=0.002, size=source.shape)
+    # ~5 cm point spacing: the metric parameters scaled x3 from the Replica reference.
+    res = register(source, target, RegistrationParams(ransac_iterations=20000).scaled(3.0))
+    assert res.accepted, res.reason
+    err = np.linalg.inv(T_true) @ res.T_target_source
+    assert np.linalg.norm(err[:3, 3]) < 0.02 and rotation_angle_deg(err[:3, :3]) < 1.0
+    assert np.all(np.linalg.eigvalsh(res.information) > 0)
+
+
+def test_rejects_unrelated_clouds():
+    rng = np.random.default_rng(1)
+    target = room_cloud(rng)
+    noise = rng.uniform(-2, 2, size=(6000, 3))
+    res = register(noise, target, RegistrationParams(ransac_iterations=20000).scaled(3.0))
+    assert not res.accepted
+
+
+def test_too_few_points():
+    res = register(np.zeros((10, 3)), np.zeros((10, 3)))
+    assert not res.accepted and "too few" in res.reason
+
+
+@pytest.mark.shared_data
+def test_icl_frames_register_without_initial_pose():
+    root = SHARED / "icl_livingroom1_micro"
+    if not root.is_dir():
+        pytest.skip("../shared/data/icl_livingroom1_micro not found: real-data registration test skipped")
+    from cokoslam.datasets import load_dataset
+
+    seq = load_dataset("icl", root, resize=(320, 240)).agents[0]
+    K = seq.intrinsics
+    a, b = seq[0], seq[20]
+    src = backproject(b.depth, K.fx, K.fy, K.cx, K.cy)
+    tgt = backproject(a.depth, K.fx, K.fy, K.cx, K.cy)
+    # Hide the true relative pose behind a large extra rotation of the source cloud.
+    T_hide = big_transform()
+    src_hidden = src @ T_hide[:3, :3].T + T_hide[:3, 3]
+    res = register(src_hidden, tgt, RegistrationParams(ransac_iterations=50000, icp_distance=0.02, max_inlier_rmse=0.02))
+    assert res.accepted, res.reason
+    T_est = res.T_target_source @ T_hide  # maps b's camera frame into a's
+    T_gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses[20]
+    err = np.linalg.inv(T_gt) @ T_est
+    assert np.linalg.norm(err[:3, 3]) < 0.03 and rotation_angle_deg(err[:3, :3]) < 2.0
