@@ -41,3 +41,21 @@ def test_dataset_error_exit_2(args):
     assert res.returncode == 2, res.stderr
     assert res.stderr.startswith("error: ") and "/nonexistent/dataset/folder" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_synth_then_reuse_then_dataset_info(tmp_path):
+    out = tmp_path / "scene"
+    args = ("synth", str(out), "--agents", "2", "--frames", "6", "--size", "64x48", "--seed", "3", "--reuse")
+    first = coko(*args)
+    assert first.returncode == 0, first.stderr
+    assert "wrote 2 agents x 6 frames" in first.stdout
+    again = coko(*args)
+    assert again.returncode == 0 and "reusing" in again.stdout
+    info = coko("dataset", "info", str(out))
+    assert info.returncode == 0, info.stderr
+    assert "agents: 2" in info.stdout and "6 frames, 64x48" in info.stdout
+
+
+def test_synth_bad_size_is_one_line_error(tmp_path):
+    res = coko("synth", str(tmp_path / "x"), "--size", "64by48")
+    assert res.returncode != 0 and "WIDTHxHEIGHT" in res.stderr
