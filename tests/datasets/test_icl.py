@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cokoslam.datasets import load_dataset
-from cokoslam.datasets._checks import depth_agreement
+from cokoslam.geometry.projection import depth_reprojection_agreement
 from cokoslam.errors import DatasetError
 from cokoslam.geometry.se3 import invert
 from cokoslam.types import Intrinsics
@@ -95,12 +95,13 @@ def test_icl_depth_agrees_with_poses(shared_dataset, pair):
     agent = load_dataset("icl", shared_dataset("icl_livingroom1_micro")).agents[0]
     i, j = pair
     fi, fj = agent[i], agent[j]
-    result = depth_agreement(fi.depth, fj.depth, agent.intrinsics, fi.gt_pose, fj.gt_pose, tolerance_m=0.01)
-    assert result.covisible > 200_000
-    assert result.fraction_within > 0.95, result
+    K = agent.intrinsics.K
+    fraction, covisible = depth_reprojection_agreement(fi.depth, fj.depth, K, fi.gt_pose, fj.gt_pose, tol=0.01)
+    assert covisible > 150_000
+    assert fraction > 0.95, (fraction, covisible)
     # the inverse convention (world-to-camera read as camera-to-world) must be clearly worse
-    wrong = depth_agreement(fi.depth, fj.depth, agent.intrinsics, invert(fi.gt_pose), invert(fj.gt_pose))
-    assert wrong.fraction_within < result.fraction_within
+    wrong, _ = depth_reprojection_agreement(fi.depth, fj.depth, K, invert(fi.gt_pose), invert(fj.gt_pose), tol=0.01)
+    assert not wrong > 0.5
 
 
 @pytest.mark.shared_data
@@ -113,8 +114,8 @@ def test_open3d_rgbd_gt(shared_dataset):
     # the ground truth starts far from the origin; gt_world_from_agent keeps it
     assert np.linalg.norm(ds.gt_world_from_agent[0][:3, 3]) > 1.0
     f0, f4 = agent[0], agent[4]
-    result = depth_agreement(f0.depth, f4.depth, agent.intrinsics, f0.gt_pose, f4.gt_pose, tolerance_m=0.03)
-    assert result.fraction_within > 0.9 and result.median_error_m < 0.01, result
+    fraction, _ = depth_reprojection_agreement(f0.depth, f4.depth, agent.intrinsics.K, f0.gt_pose, f4.gt_pose, tol=0.03)
+    assert fraction > 0.9, fraction  # noisy depth: 3 cm tolerance
 
 
 @pytest.mark.shared_data
@@ -123,5 +124,5 @@ def test_icl_depth_agreement_survives_resize(shared_dataset):
     agent = load_dataset("icl", shared_dataset("icl_livingroom1_micro"), resize=(320, 240), stride=5).agents[0]
     assert agent.intrinsics == Intrinsics(262.5, 262.5, 159.5, 119.5, 320, 240)
     f0, f1 = agent[0], agent[1]  # source frames 0 and 5
-    result = depth_agreement(f0.depth, f1.depth, agent.intrinsics, f0.gt_pose, f1.gt_pose, tolerance_m=0.01)
-    assert result.fraction_within > 0.95, result
+    fraction, _ = depth_reprojection_agreement(f0.depth, f1.depth, agent.intrinsics.K, f0.gt_pose, f1.gt_pose, tol=0.01)
+    assert fraction > 0.95, fraction

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cokoslam.datasets import load_dataset
-from cokoslam.datasets._checks import depth_agreement
+from cokoslam.geometry.projection import depth_reprojection_agreement
 from cokoslam.errors import DatasetError
 from cokoslam.geometry.se3 import invert
 from cokoslam.types import Intrinsics
@@ -68,6 +68,7 @@ def test_kinect_dining(shared_dataset):
     assert 1.0 < np.median(frame.depth[valid]) < 5.0
     # poses are approximate (cm-level): only check that camera-to-world is the right reading
     f3, f4 = agent[3], agent[4]
-    right = depth_agreement(f3.depth, f4.depth, agent.intrinsics, f3.gt_pose, f4.gt_pose, tolerance_m=0.05)
-    wrong = depth_agreement(f3.depth, f4.depth, agent.intrinsics, invert(f3.gt_pose), invert(f4.gt_pose), 0.05)
-    assert right.median_error_m < 0.05 and wrong.median_error_m > 0.2, (right, wrong)
+    K = agent.intrinsics.K
+    right, _ = depth_reprojection_agreement(f3.depth, f4.depth, K, f3.gt_pose, f4.gt_pose, tol=0.05, occlusion_margin=0.1)
+    wrong, _ = depth_reprojection_agreement(f3.depth, f4.depth, K, invert(f3.gt_pose), invert(f4.gt_pose), tol=0.05, occlusion_margin=0.1)
+    assert right > 0.5 and not wrong > 0.3, (right, wrong)
