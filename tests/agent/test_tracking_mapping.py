@@ -1,0 +1,56 @@
+"""Tracker and mapper on real rendered frames: mapping fits the keyframe, tracking recovers motion."""
+
+import numpy as np
+import torch
+
+from cokoslam.agent.agent import mapper_params, render_config, tracker_params
+from cokoslam.agent.mapper import CompactionParams, Keyframe, Mapper
+from cokoslam.agent.tracker import Tracker
+from cokoslam.config import load_config
+from cokoslam.evaluation.image import psnr
+from cokoslam.gaussians.model import GaussianModel
+from cokoslam.geometry.se3 import invert, rotation_angle_deg
+
+
+def keyframe(frame, T_wc):
+    return Keyframe(frame.index, torch.as_tensor(frame.rgb, dtype=torch.float32) / 255.0, torch.as_tensor(frame.depth), T_wc)
+
+
+def mapped_first_frame(seq, iterations=150, compaction=None):
+    cfg = load_config("synthetic", ["dataset.resize=null", f"mapping.new_submap_iterations={iterations}"])
+    mapper = Mapper(mapper_params(cfg), seq.intrinsics, render_config(cfg), compaction, seed=0)
+    model = GaussianModel()
+    kf = keyframe(seq[0], np.eye(4))
+    stats = mapper.map(model, [kf], new_submap=True)
+    return cfg, mapper, model, kf, stats
+
+
+def test_mapping_fits_the_first_keyframe(tiny_seq):
+    cfg, mapper, model, kf, stats = mapped_first_frame(tiny_seq)
+    assert stats.seeded > 500 and len(model) > 300
+    with torch.no_grad():
+        out = mapper._render(model, kf)
+    assert psnr(out.rgb, kf.rgb) > 24.0
+    valid = kf.depth > 0
+    assert float((out.depth - kf.depth).abs()[valid].mean()) < 0.05  # metres
+    assert torch.isfinite(model.means).all()
+
+
+def test_compaction_removes_gaussians(tiny_seq):
+    _, _, plain, _, _ = mapped_first_frame(tiny_seq)
+    _, _, compact, _, stats = mapped_first_frame(tiny_seq, compaction=CompactionParams(5e-4, 0.8, 0.005, 0.7, 0.95))
+    assert stats.removed_by_compaction > 0
+    assert len(compact) < len(plain)
+
+
+def test_tracking_recovers_the_camera_motion(tiny_seq):
+    cfg, _, model, _, _ = mapped_first_frame(tiny_seq)
+    cfg = load_config("synthetic", ["dataset.resize=null", "tracking.iterations=80"])
+    tracker = Tracker(tracker_params(cfg), tiny_seq.intrinsics, None, render_config(cfg))
+    frame = tiny_seq[3]
+    gt = tiny_seq.gt_poses[3]
+    T_wc, _, _, iters = tracker.refine(model, np.eye(4), frame.rgb, frame.depth)  # start from frame 0's pose
+    err_init = np.linalg.norm(gt[:3, 3])
+    err = invert(gt) @ T_wc
+    assert iters == 80
+    assert np.linalg.norm(err[:3, 3]) < 0.5 * err_init and rotation_angle_deg(err[:3, :3]) < 1.0
