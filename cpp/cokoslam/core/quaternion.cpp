@@ -1,6 +1,5 @@
 #include "cokoslam/core/quaternion.hpp"
 
-#include <cmath>
 #include <omp.h>
 
 namespace coko {
@@ -10,17 +9,8 @@ void quat_to_rotmat(const scalar_t* quats, int64_t n, scalar_t* rotmats, int num
   if (num_threads <= 0) num_threads = omp_get_max_threads();
 #pragma omp parallel for num_threads(num_threads) schedule(static)
   for (int64_t i = 0; i < n; ++i) {
-    const scalar_t* q = quats + 4 * i;
-    scalar_t* R = rotmats + 9 * i;
-    scalar_t norm = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    if (!(norm > scalar_t(0))) {
-      for (int k = 0; k < 9; ++k) R[k] = (k % 4 == 0) ? scalar_t(1) : scalar_t(0);
-      continue;
-    }
-    const scalar_t w = q[0] / norm, x = q[1] / norm, y = q[2] / norm, z = q[3] / norm;
-    R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z);     R[2] = 2 * (x * z + w * y);
-    R[3] = 2 * (x * y + w * z);     R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
-    R[6] = 2 * (x * z - w * y);     R[7] = 2 * (y * z + w * x);     R[8] = 1 - 2 * (x * x + y * y);
+    scalar_t qn[4];
+    quat_to_rotmat_one(quats + 4 * i, rotmats + 9 * i, qn);
   }
 }
 

@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
-import logging
-import sys
+import os
+
+# Agents and server share a few cores: OpenMP threads that spin at barriers while their partner is
+# descheduled make every parallel region crawl (measured: 29 ms -> 70-440 ms per rasterizer step).
+# Passive waiting must be chosen before the OpenMP runtime starts, i.e. before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import logging  # noqa: E402
+import sys  # noqa: E402
 from pathlib import Path
 from typing import Annotated, Optional
 
-import typer
+import typer  # noqa: E402
 
-from cokoslam import __version__
-from cokoslam.errors import CokoError
+from cokoslam import __version__  # noqa: E402
+from cokoslam.errors import CokoError  # noqa: E402
 
 app = typer.Typer(
     name="coko",
@@ -199,7 +206,7 @@ def bench_raster(
     from cokoslam.rasterizer.benchmark import DEFAULT_RESOLUTIONS, DEFAULT_SIZES, format_table, run_raster_benchmark
 
     sizes, resolutions = ((50_000,), ((320, 240),)) if quick else (DEFAULT_SIZES, DEFAULT_RESOLUTIONS)
-    rows = run_raster_benchmark(sizes=sizes, resolutions=resolutions, num_threads=threads)
+    rows = run_raster_benchmark(sizes=sizes, resolutions=resolutions, num_threads=threads, torch_max_gaussians=50_000)
     typer.echo(json.dumps(rows, indent=2) if json_out else format_table(rows))
 
 

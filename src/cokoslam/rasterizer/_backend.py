@@ -1,13 +1,20 @@
-"""Sole importer of the compiled `_native` module, and backend availability."""
+"""Sole importer of the compiled `_native` module, backend availability and selection."""
 
 from __future__ import annotations
 
 import functools
 import importlib
 import importlib.util
+import logging
 from types import ModuleType
 
+import torch
+
 from cokoslam.errors import BackendUnavailable
+
+_log = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "cpu", "torch", "gsplat")
 
 
 @functools.cache
@@ -25,9 +32,15 @@ def native_module() -> ModuleType:
 def _gsplat_usable() -> bool:
     if importlib.util.find_spec("gsplat") is None:
         return False
-    import torch
-
     return torch.cuda.is_available()
+
+
+def _native_usable() -> bool:
+    try:
+        native_module()
+    except BackendUnavailable:
+        return False
+    return True
 
 
 def available_backends() -> list[str]:
@@ -35,10 +48,31 @@ def available_backends() -> list[str]:
     backends = []
     if _gsplat_usable():
         backends.append("gsplat")
-    try:
-        native_module()
+    if _native_usable():
         backends.append("cpu")
-    except BackendUnavailable:
-        pass
     backends.append("torch")
     return backends
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    """The concrete backend for `backend` and tensors on `device`.
+
+    "auto": gsplat for CUDA tensors when gsplat is installed; else cpu for CPU tensors when the
+    native module is built; else torch (which runs on any device). Naming a backend that cannot
+    run raises BackendUnavailable or ValueError; it never falls back silently.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        if device.type == "cuda" and _gsplat_usable():
+            return "gsplat"
+        if device.type == "cpu" and _native_usable():
+            return "cpu"
+        if device.type == "cuda":
+            _log.warning("gsplat is not installed: rendering CUDA tensors with the slow torch backend")
+        return "torch"
+    if backend == "cpu":
+        native_module()  # raises BackendUnavailable with the build hint
+        if device.type != "cpu":
+            raise ValueError(f"the cpu backend needs CPU tensors, got tensors on {device}")
+    return backend
