@@ -84,7 +84,8 @@ def test_icl_living_room(shared_dataset):
     assert 0.01 < np.median(steps) < 0.04  # ~2.4 cm per frame
     frame = agent[0]
     assert frame.rgb.shape == (480, 640, 3) and frame.depth.shape == (480, 640)
-    assert 1.0 < np.median(frame.depth[frame.depth > 0]) < 3.0
+    median = np.median(frame.depth[frame.depth > 0])
+    assert median > 1.0 and median < 3.0
 
 
 @pytest.mark.shared_data

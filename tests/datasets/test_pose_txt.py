@@ -65,7 +65,8 @@ def test_kinect_dining(shared_dataset):
     frame = agent[0]
     valid = frame.depth > 0
     assert 0.6 < valid.mean() < 0.75  # ~68 % valid Kinect depth
-    assert 1.0 < np.median(frame.depth[valid]) < 5.0
+    median = np.median(frame.depth[valid])
+    assert median > 1.0 and median < 5.0
     # poses are approximate (cm-level): only check that camera-to-world is the right reading
     f3, f4 = agent[3], agent[4]
     K = agent.intrinsics.K

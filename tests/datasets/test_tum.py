@@ -136,4 +136,5 @@ def test_tum_single_frame_as_folder(tmp_path, shared_dataset):
     assert ds.kind == "folder" and frame.rgb.shape == (480, 640, 3)
     valid = frame.depth[frame.depth > 0]
     assert 0.75 < valid.size / frame.depth.size < 0.85
-    assert 1.0 < float(np.median(valid)) < 4.0  # a desk scene: metres, so the scale is right
+    median = float(np.median(valid))
+    assert median > 1.0 and median < 4.0  # a desk scene: metres, so the scale is right

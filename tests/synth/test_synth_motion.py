@@ -22,7 +22,7 @@ def _yaw(T):
 
 def _check_motion(poses):
     cm, deg = _steps(poses)
-    assert 1.0 <= cm.mean() <= 3.0 and cm.max() <= 3.0, (cm.mean(), cm.max())
+    assert cm.mean() >= 1.0 and cm.mean() <= 3.0 and cm.max() <= 3.0, (cm.mean(), cm.max())
     assert 0.5 <= deg.mean() <= 2.0 and deg.max() <= 2.5, (deg.mean(), deg.max())
     # Smooth: no jumps in velocity (second difference of position well below the step size).
     accel = np.linalg.norm(np.diff(poses[:, :3, 3], 2, axis=0), axis=1) * 100

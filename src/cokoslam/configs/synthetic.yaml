@@ -3,8 +3,12 @@
 # (replica_multiagent): frames are mapped at 160x120 (1/2 of the generated size in each axis),
 # tracking uses 30 instead of 60 iterations with 5x / 2.5x larger rotation / translation steps
 # (fewer iterations at a lower resolution need larger steps to converge from the same error),
-# mapping 30 instead of 50 iterations per keyframe and 300 instead of 1000 for a new submap, and
-# seeding uses 4000 + 400 pixels instead of 60000 + 5000.
+# mapping 30 instead of 50 iterations per keyframe and 300 instead of 1000 for a new submap, each
+# step renders the current keyframe and 2 random others instead of all of the submap's keyframes,
+# and seeding uses 4000 + 400 pixels instead of 60000 + 5000.
+# Measured with `OMP_NUM_THREADS=1 coko run synthetic --dataset out/demo_scene --set agents=[0]`
+# (agent 0 of the `make demo` scene, 300 frames): ATE 0.84 cm, keyframe PSNR 33.3 dB,
+# 0.89 frames/s on one core (all keyframes per step instead: 0.63 cm, 33.7 dB, 0.56 frames/s on two).
 name: synthetic
 dataset:
   kind: replica_multiagent
@@ -18,3 +22,4 @@ mapping:
   new_submap_iterations: 300
   new_submap_points: 4000
   new_submap_gradient_points: 400
+  keyframes_per_iteration: 3
