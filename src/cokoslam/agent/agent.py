@@ -162,7 +162,7 @@ def render_config(cfg: CokoConfig) -> RenderConfig:
 
 def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrinsics, emit: Callable[[SubmapMessage], None], descriptor=None) -> Agent:
     """The factory: the only place that reads the config for an agent."""
-    from cokoslam.features import build_descriptor
+    from cokoslam.features.descriptors import CALIBRATED_THRESHOLDS, build_descriptor  # heavy: lazy
 
     rcfg = render_config(cfg)
     t = cfg.tracking
@@ -174,8 +174,6 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end) if c.enabled else None
     mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction, seed=cfg.seed + 1000 * agent_id)
     k = cfg.keyframing
-    from cokoslam.features.descriptors import CALIBRATED_THRESHOLDS
-
     alpha, beta = CALIBRATED_THRESHOLDS[k.descriptor]
     alpha = alpha if k.threshold is None else k.threshold
     beta = beta if k.new_submap_threshold is None else k.new_submap_threshold

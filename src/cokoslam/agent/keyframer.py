@@ -50,12 +50,13 @@ class Keyframer:
         self.max_keyframes = max_keyframes
         self.every_n = every_n
         self.new_submap_every = new_submap_every
-        self._features: list[np.ndarray] = []  # keyframe features of the current submap
+        self._features: list[np.ndarray] = []  # keyframe features of the current submap (feature mode)
+        self._n_keyframes = 0  # keyframes of the current submap
         self._submap_start_frame: int | None = None
 
     @property
     def n_keyframes(self) -> int:
-        return len(self._features)
+        return self._n_keyframes
 
     def decide(self, frame_index: int, feature: np.ndarray | None) -> KeyframeDecision:
         """Classify a frame. The first frame ever starts the first submap."""
@@ -82,6 +83,9 @@ class Keyframer:
         """Record the decision that the agent acted on (a new submap resets the keyframe set)."""
         if decision == "new_submap":
             self._features = []
+            self._n_keyframes = 0
             self._submap_start_frame = frame_index
         if decision in ("new_submap", "keyframe"):
-            self._features.append(np.zeros(1) if feature is None else np.asarray(feature, dtype=np.float64))
+            self._n_keyframes += 1
+            if feature is not None:
+                self._features.append(np.asarray(feature, dtype=np.float64))

@@ -21,7 +21,7 @@ import torch
 from cokoslam.agent.odometry import RGBDOdometry, constant_velocity
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.geometry.se3 import invert
-from cokoslam.geometry.torch_ops import pose_from_quat_trans, transform_gaussians
+from cokoslam.geometry.torch_ops import pose_from_quat_trans, quat_multiply, transform_gaussians
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.types import Intrinsics
 
@@ -136,8 +136,6 @@ class Tracker:
 
 
 def _rotate_quats(q: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
-    from cokoslam.geometry.torch_ops import quat_multiply
-
     qn = q / q.norm()
     return quat_multiply(qn.expand_as(quats), quats)
 

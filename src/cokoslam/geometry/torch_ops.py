@@ -56,7 +56,5 @@ def transform_gaussians(
 
 def pose_from_quat_trans(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """[4] wxyz (any norm), [3] -> [4, 4] differentiable rigid transform."""
-    T = torch.eye(4, dtype=t.dtype, device=t.device)
-    T = T.clone()
-    top = torch.cat([quat_to_rotmat(q), t[:, None]], 1)
-    return torch.cat([top, T[3:]], 0)
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=t.dtype, device=t.device)
+    return torch.cat([torch.cat([quat_to_rotmat(q), t[:, None]], 1), bottom], 0)
