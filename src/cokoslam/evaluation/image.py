@@ -1,4 +1,4 @@
-"""Image metrics on torch tensors [H, W, 3] in [0, 1] (PSNR, SSIM, depth L1), plus a differentiable SSIM.
+"""Image metrics on torch tensors [H, W, 3] in [0, 1] (PSNR, SSIM, MS-SSIM, depth L1); SSIM is differentiable.
 
 SSIM uses the standard 11x11 Gaussian window (sigma 1.5), C1 = 0.01^2, C2 = 0.03^2.
 """
@@ -19,14 +19,10 @@ def _gaussian_window(size: int, sigma: float, dtype: torch.dtype, device: str) -
     return (g[:, None] * g[None, :])[None, None]  # [1, 1, S, S]
 
 
-def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    """Mean SSIM of two images [H, W, C] in [0, 1] (differentiable; 'same' padding like 3DGS)."""
-    if a.shape != b.shape or a.ndim != 3:
-        raise ValueError(f"ssim expects two [H, W, C] images of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
-    c = a.shape[2]
-    x = a.permute(2, 0, 1)[None]
-    y = b.permute(2, 0, 1)[None]
-    w = _gaussian_window(window, sigma, a.dtype, str(a.device)).expand(c, 1, window, window)
+def _ssim_terms(x: torch.Tensor, y: torch.Tensor, window: int, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel SSIM and its contrast-structure factor cs for batched images [1, C, H, W]."""
+    c = x.shape[1]
+    w = _gaussian_window(window, sigma, x.dtype, str(x.device)).expand(c, 1, window, window)
     pad = window // 2
     mu_x = F.conv2d(x, w, padding=pad, groups=c)
     mu_y = F.conv2d(y, w, padding=pad, groups=c)
@@ -34,9 +30,72 @@ def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5)
     syy = F.conv2d(y * y, w, padding=pad, groups=c) - mu_y**2
     sxy = F.conv2d(x * y, w, padding=pad, groups=c) - mu_x * mu_y
     c1, c2 = 0.01**2, 0.03**2
-    num = (2 * mu_x * mu_y + c1) * (2 * sxy + c2)
-    den = (mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2)
-    return (num / den).mean()
+    cs = (2 * sxy + c2) / (sxx + syy + c2)
+    luminance = (2 * mu_x * mu_y + c1) / (mu_x**2 + mu_y**2 + c1)
+    return luminance * cs, cs
+
+
+def _check_pair(name: str, a: torch.Tensor, b: torch.Tensor) -> None:
+    if a.shape != b.shape or a.ndim != 3:
+        raise ValueError(f"{name} expects two [H, W, C] images of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """Mean SSIM of two images [H, W, C] in [0, 1] (differentiable; 'same' padding like 3DGS)."""
+    _check_pair("ssim", a, b)
+    ssim_map, _ = _ssim_terms(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], window, sigma)
+    return ssim_map.mean()
+
+
+# Wang, Simoncelli & Bovik, "Multi-scale structural similarity for image quality assessment" (2003):
+# the exponents of scales 1 (full resolution) to 5.
+MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+
+
+def ms_ssim_scales(height: int, width: int, window: int = 11, max_scales: int = len(MS_SSIM_WEIGHTS)) -> int:
+    """How many MS-SSIM scales fit an image: scale m (1-based) is downsampled 2^(m-1) times, and
+    the usual rule (as in the reference implementations) wants the smaller side to exceed
+    (window - 1) * 2^(m-1), i.e. > 160 px for 5 scales with 11x11 windows. Our CPU-sized frames
+    (160x120) get 4 scales, 96x72 gets 3; at least 1 is always used."""
+    side = min(height, width)
+    scales = 1
+    while scales < max_scales and side > (window - 1) * 2**scales:
+        scales += 1
+    return scales
+
+
+def ms_ssim(
+    a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5, scales: int | None = None
+) -> torch.Tensor:
+    """Multi-scale SSIM (Wang et al. 2003) of two images [H, W, C] in [0, 1].
+
+    MS-SSIM = cs_1^w1 * ... * cs_(M-1)^w(M-1) * ssim_M^wM, with each term averaged over its scale,
+    2x2 average pooling between scales and the 2003 weights. The paper uses M = 5 scales, which
+    needs images of at least 161 px on the smaller side; smaller images use as many scales as fit
+    (`ms_ssim_scales`) with the first M weights renormalised to sum to 1, so M = 1 is plain SSIM.
+    Negative terms (anti-correlated structure) are clamped to 0 before the fractional powers, as
+    the common implementations do. `scales` forces M (1..5). Same window and padding as `ssim`.
+    """
+    _check_pair("ms_ssim", a, b)
+    h, w = a.shape[:2]
+    if scales is None:
+        scales = ms_ssim_scales(h, w, window)
+    if not 1 <= scales <= len(MS_SSIM_WEIGHTS):
+        raise ValueError(f"ms_ssim scales must be in 1..{len(MS_SSIM_WEIGHTS)}, got {scales}")
+    if min(h, w) < 2 ** (scales - 1):
+        raise ValueError(f"a {w}x{h} image is too small for {scales} MS-SSIM scales")
+    weights = torch.tensor(MS_SSIM_WEIGHTS[:scales], dtype=a.dtype, device=a.device)
+    weights = weights / weights.sum()
+    x = a.permute(2, 0, 1)[None]
+    y = b.permute(2, 0, 1)[None]
+    terms = []
+    for m in range(scales):
+        ssim_map, cs_map = _ssim_terms(x, y, window, sigma)
+        terms.append((ssim_map if m == scales - 1 else cs_map).mean().clamp_min(0.0))
+        if m < scales - 1:
+            x = F.avg_pool2d(x, 2)
+            y = F.avg_pool2d(y, 2)
+    return torch.prod(torch.stack(terms) ** weights)
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
