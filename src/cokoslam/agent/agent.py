@@ -144,7 +144,8 @@ class Agent:
 def tracker_params(cfg: CokoConfig) -> TrackerParams:
     t = cfg.tracking
     return TrackerParams(t.iterations, t.w_color, t.lr_rotation, t.lr_translation, t.init_error_ratio, t.extra_iterations_factor,
-                         t.filter_outlier_depth, t.outlier_depth_factor, t.alpha_power, t.mask_invalid_depth)
+                         t.filter_outlier_depth, t.outlier_depth_factor, t.alpha_power, t.mask_invalid_depth,
+                         t.converge_tol, t.converge_patience)
 
 
 def mapper_params(cfg: CokoConfig) -> MapperParams:
@@ -171,7 +172,7 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
         odometry = RGBDOdometry(intrinsics.K, t.odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
     tracker = Tracker(tracker_params(cfg), intrinsics, odometry, rcfg)
     c = cfg.compaction
-    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end) if c.enabled else None
+    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end, c.remove_below) if c.enabled else None
     mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction, seed=cfg.seed + 1000 * agent_id)
     k = cfg.keyframing
     alpha, beta = CALIBRATED_THRESHOLDS[k.descriptor]

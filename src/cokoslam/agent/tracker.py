@@ -7,6 +7,11 @@ by D and renders with an identity viewmat, so autograd only flows into D. Loss p
     alpha^p * ( w * |rgb - rgb_gt|_1  +  (1 - w) * |depth - depth_gt| )
 with depth terms only where the measured depth is valid and not an outlier. The pose with the
 lowest loss seen is kept. No ground truth is read here.
+
+Two savings that do not change the optimum: Gaussians that do not reach the image from the
+initial pose are dropped before the loop (the correction is millimetres, so the visible set does
+not change), and the loop stops early once the best loss has improved by less than
+`converge_tol` (relative) over `converge_patience` steps.
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ class TrackerParams:
     outlier_depth_factor: float
     alpha_power: float
     mask_invalid_depth: bool
+    converge_tol: float = 0.0
+    converge_patience: int = 5
 
 
 @dataclass(frozen=True)
@@ -95,6 +102,10 @@ class Tracker:
         with torch.no_grad():
             means0, quats0 = transform_gaussians(viewmat0, model.means.detach(), model.quats.detach())
             frozen = (means0, quats0, model.scales.detach(), model.opacities.detach(), model.colors.detach())
+            visible = render_gaussians(*frozen, self.intr, torch.eye(4, dtype=dtype), self.render_cfg).radii > 0
+            if not bool(visible.any()):
+                return T_init, float("nan"), float("nan"), 0
+            frozen = tuple(x[visible] for x in frozen)
         gt_rgb = torch.as_tensor(rgb, dtype=dtype) / 255.0
         gt_depth = torch.as_tensor(depth, dtype=dtype)
         depth_valid = gt_depth > 0
@@ -104,6 +115,7 @@ class Tracker:
 
         iterations = self.p.iterations
         best = (float("inf"), q.detach().clone(), t.detach().clone())
+        history: list[float] = []  # best loss after each step
         initial = float("nan")
         it = 0
         while it < iterations:
@@ -119,6 +131,10 @@ class Tracker:
             loss.backward()
             opt.step()
             it += 1
+            history.append(best[0])
+            k = self.p.converge_patience
+            if self.p.converge_tol > 0 and len(history) > k and history[-k - 1] - history[-1] <= self.p.converge_tol * history[-k - 1]:
+                break
         if iterations == 0:
             return T_init, float("nan"), float("nan"), 0
         self._recent_losses.append(best[0])

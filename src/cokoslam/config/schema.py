@@ -51,6 +51,8 @@ class TrackingConfig(Section):
     outlier_depth_factor: float = Field(50.0, gt=0, description="depth residuals above this x median are masked")
     alpha_power: float = Field(3.0, ge=0, description="per-pixel loss weight alpha^p (soft alpha)")
     mask_invalid_depth: bool = Field(False, description="also mask the colour loss where depth is invalid")
+    converge_tol: float = Field(0.0, ge=0, description="stop early when the best loss improved by less than this fraction over converge_patience steps (0 = never; the reference)")
+    converge_patience: int = Field(5, ge=1)
 
 
 class MappingConfig(Section):
@@ -100,6 +102,7 @@ class CompactionConfig(Section):
     epsilon: float = Field(0.005, ge=0, description="stop when ||a - z||^2 <= epsilon")
     start: float = Field(0.7, ge=0, le=1, description="window start, fraction of a mapping call's iterations")
     end: float = Field(0.95, ge=0, le=1, description="window end (zeroed Gaussians removed here)")
+    remove_below: float | None = Field(None, gt=0, lt=1, description="remove a zeroed Gaussian only once the penalty has driven its opacity below this (null: remove every zeroed one, the paper's rule)")
 
     @model_validator(mode="after")
     def _window(self) -> "CompactionConfig":
@@ -152,7 +155,10 @@ class MergeConfig(Section):
 class TransportConfig(Section):
     endpoint: str = Field("tcp/127.0.0.1:7447", description="the server's Zenoh endpoint")
     precision: Literal["fp32", "fp16"] = "fp32"
-    ack_timeout_s: float = Field(5.0, gt=0)
+    ack_timeout_s: float = Field(5.0, gt=0, description="resend a submap not acknowledged within this")
+    connect_timeout_s: float = Field(30.0, gt=0, description="an agent gives up when the server is not reachable within this")
+    done_timeout_s: float = Field(120.0, gt=0, description="after its last frame, an agent waits this long for every acknowledgement")
+    poses_timeout_s: float = Field(900.0, gt=0, description="then this long for the server's pose corrections (sent after the merge)")
     heartbeat_s: float = Field(1.0, gt=0)
     max_message_mb: float = Field(256.0, gt=0)
     link_rate_mbit: float | None = Field(None, gt=0, description="optional link model: rate limit in Mbit/s")
