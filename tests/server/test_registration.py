@@ -90,3 +90,19 @@ def test_icl_frames_register_without_initial_pose():
     T_gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses[20]
     err = np.linalg.inv(T_gt) @ T_est
     assert np.linalg.norm(err[:3, 3]) < 0.03 and rotation_angle_deg(err[:3, :3]) < 2.0
+
+
+def test_colour_check_accepts_matching_and_rejects_mismatched_colours():
+    rng = np.random.default_rng(2)
+    target = room_cloud(rng)
+    colors = np.stack([0.5 + 0.4 * np.sin(2.0 * target[:, 0]), 0.5 + 0.4 * np.sin(1.5 * target[:, 1]), 0.5 + 0.4 * np.cos(3.0 * target[:, 2])], 1)
+    T_true = big_transform()
+    source = (target - T_true[:3, 3]) @ T_true[:3, :3]
+    p = RegistrationParams(ransac_iterations=20000).scaled(3.0)
+    ok = register(source, target, p, colors, colors)
+    assert ok.accepted, ok.reason
+    assert ok.color_agreement is not None and ok.color_agreement > 0.9
+    # The same geometry with colours that do not belong to it: the geometry alone would pass.
+    wrong = register(source, target, p, colors, rng.permutation(colors))
+    assert not wrong.accepted and "colour agreement" in wrong.reason
+    assert register(source, target, p).color_agreement is None

@@ -102,7 +102,6 @@ class CompactionConfig(Section):
     epsilon: float = Field(0.005, ge=0, description="stop when ||a - z||^2 <= epsilon")
     start: float = Field(0.7, ge=0, le=1, description="window start, fraction of a mapping call's iterations")
     end: float = Field(0.95, ge=0, le=1, description="window end (zeroed Gaussians removed here)")
-    remove_below: float | None = Field(None, gt=0, lt=1, description="remove a zeroed Gaussian only once the penalty has driven its opacity below this (null: remove every zeroed one, the paper's rule)")
 
     @model_validator(mode="after")
     def _window(self) -> "CompactionConfig":
@@ -133,6 +132,11 @@ class RegistrationConfig(Section):
     min_fitness: float = Field(0.35, ge=0, le=1)
     max_inlier_rmse: float = Field(0.01, gt=0)
     rd_min_alpha: float = Field(0.9, ge=0, le=1, description="rendered-depth clouds keep pixels with alpha above this")
+    rd_views: int = Field(8, ge=1, description="rd: keyframe renders fused into a submap's cloud (1 = the anchor view only, the paper; measured: anchor-only clouds of two agents overlap too little)")
+    rd_normalize_depth: bool = Field(False, description="rd: divide rendered depth by alpha (biases depth: the mapper fits the undivided depth; server/clouds.py)")
+    color_check: bool = Field(True, description="reject registrations whose matched points disagree in colour (rd, pcd)")
+    color_tolerance: float = Field(0.05, gt=0, description="mean absolute RGB difference under which a matched point agrees")
+    min_color_agreement: float = Field(0.8, ge=0, le=1, description="fraction of matched points that must agree in colour")
 
 
 class PoseGraphConfig(Section):
@@ -148,6 +152,7 @@ class MergeConfig(Section):
     refine_iterations: int = Field(3000, ge=0)
     refine_lr_means: float = Field(1.6e-4, gt=0)
     refine_lr_colors: float = Field(2.5e-3, gt=0)
+    refine_lr_opacities: float = Field(0.0, ge=0, description="0 = colour and position only (the paper)")
     prune_opacity: float = Field(0.005, ge=0, lt=1)
     use_keyframe_images: bool = Field(False, description="agents also send keyframe images for refinement (counted as bytes)")
 

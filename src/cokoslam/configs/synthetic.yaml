@@ -23,3 +23,13 @@ mapping:
   new_submap_points: 4000
   new_submap_gradient_points: 400
   keyframes_per_iteration: 3
+registration:
+  # At 160x120 and ~4.5 m median depth the point spacing is ~8x Replica's full-resolution one, so
+  # the metric registration parameters are scaled by 8 (measured: 4 -> fitness too low, no loop;
+  # 1 -> no loop and 806 s of RANSAC; 8 -> agent 1 within 2.65 cm / 0.44 deg, benchmarks/bm_server.py).
+  scene_scale: 8
+merge:
+  # A CPU budget for the refinement (the reference runs 3000 steps on a GPU), with larger steps.
+  refine_iterations: 300
+  refine_lr_means: 3.2e-4
+  refine_lr_colors: 0.01

@@ -2,11 +2,20 @@
 
 Coarse: voxel downsample, normals, FPFH, RANSAC on mutual feature matches with edge-length and
 distance checkers. Fine: point-to-plane ICP on the (lightly downsampled) full clouds starting from
-RANSAC. Accepted when the ICP fitness and inlier RMSE pass, and ICP stayed close to RANSAC
-(a consistency check: a good coarse match needs only a small fine correction). The information
+RANSAC, coarse to fine. Accepted when the ICP fitness and inlier RMSE pass, and either the colour
+check passes (below) or, for clouds without colours, ICP stayed close to RANSAC (a consistency
+check: a good coarse match needs only a small fine correction). The information
 matrix comes from the ICP correspondences (Open3D), rescaled to an effective number of
 independent points so that thousands of correlated correspondences do not claim millimetre
 certainty.
+
+Colour check (when both clouds carry colours, rd and pcd): the fraction of ICP correspondences
+whose colours agree (mean absolute RGB difference <= color_tolerance) must reach
+min_color_agreement. It assumes the agents' cameras see similar colours; raise the tolerance for
+cameras with very different exposure. Geometry alone is ambiguous in rooms: floors and walls let
+wrong transforms reach the fitness of right ones (demo scene, scene_scale 8: fitness 0.31-0.58 for
+matches metres off, 0.47-0.64 for right ones), while colours separate them clearly (agreement
+0.11-0.28 vs 0.91-0.94).
 
 Metric parameters are the reference (Replica) values times `scene_scale`.
 """
@@ -40,6 +49,8 @@ class RegistrationParams:
     max_icp_correction_m: float = 0.10
     max_icp_correction_deg: float = 10.0
     information_points: int = 200
+    color_tolerance: float = 0.05
+    min_color_agreement: float = 0.8
     seed: int = 0
 
     def scaled(self, s: float) -> "RegistrationParams":
@@ -68,6 +79,7 @@ class RegistrationResult:
     accepted: bool
     reason: str
     seconds: float
+    color_agreement: float | None = None  # fraction of ICP correspondences with agreeing colours (None: no colours)
 
 
 def _cloud(points: np.ndarray, colors: np.ndarray | None = None):
@@ -88,8 +100,11 @@ def _features(pc, p: RegistrationParams):
     return down, fpfh
 
 
-def register(source_points: np.ndarray, target_points: np.ndarray, p: RegistrationParams = RegistrationParams()) -> RegistrationResult:
-    """Register two clouds [M, 3] (each in its own anchor camera frame) with no initial guess."""
+def register(source_points: np.ndarray, target_points: np.ndarray, p: RegistrationParams = RegistrationParams(),
+             source_colors: np.ndarray | None = None, target_colors: np.ndarray | None = None) -> RegistrationResult:
+    """Register two clouds [M, 3] (each in its own anchor camera frame) with no initial guess.
+
+    Colours [M, 3] in [0, 1], when given for both clouds, enable the colour check."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -98,7 +113,9 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
     if len(source_points) < 100 or len(target_points) < 100:
         return fail(f"too few points ({len(source_points)}, {len(target_points)})")
     o3d.utility.random.seed(p.seed)
-    src, tgt = _cloud(source_points), _cloud(target_points)
+    use_colors = source_colors is not None and target_colors is not None
+    src = _cloud(source_points, source_colors if use_colors else None)
+    tgt = _cloud(target_points, target_colors if use_colors else None)
     src_down, src_fpfh = _features(src, p)
     tgt_down, tgt_fpfh = _features(tgt, p)
     if len(src_down.points) < 10 or len(tgt_down.points) < 10:
@@ -112,13 +129,21 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
     T_coarse = np.asarray(ransac.transformation)
     if ransac.fitness <= 0:
         return fail("RANSAC found no consistent match")
-    # Fine stage on clouds at half the coarse voxel: dense enough for ICP, far cheaper than raw.
-    src_fine = src.voxel_down_sample(p.voxel_size / 2)
-    tgt_fine = tgt.voxel_down_sample(p.voxel_size / 2)
-    tgt_fine.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius, max_nn=30))
-    icp = reg.registration_icp(src_fine, tgt_fine, p.icp_distance, T_coarse, reg.TransformationEstimationPointToPlane(),
-                               reg.ICPConvergenceCriteria(1e-9, 1e-9, p.icp_iterations))
-    T = np.asarray(icp.transformation).copy()
+    # Fine stage: point-to-plane ICP from the RANSAC pose, coarse to fine: 4x and 2x icp_distance on
+    # clouds at half the coarse voxel, then icp_distance on clouds at a quarter of it. RANSAC on
+    # coarse voxels can be tens of centimetres off; one ICP at the final small distance then has
+    # too few correspondences to pull in and stops in a nearby minimum.
+    T = T_coarse.copy()
+    icp = None
+    src_fine = tgt_fine = None
+    for factor, voxel in ((4.0, p.voxel_size / 2), (2.0, p.voxel_size / 2), (1.0, p.voxel_size / 4)):
+        if src_fine is None or voxel != prev_voxel:
+            src_fine, tgt_fine = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
+            tgt_fine.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius, max_nn=30))
+            prev_voxel = voxel
+        icp = reg.registration_icp(src_fine, tgt_fine, factor * p.icp_distance, T, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(1e-6, 1e-6, p.icp_iterations))
+        T = np.asarray(icp.transformation).copy()
     n_corr = len(icp.correspondence_set)
     info = np.zeros((6, 6))
     if n_corr > 0:
@@ -126,6 +151,11 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
         # Open3D sums J^T J over correspondences with unit noise; rescale to `information_points`
         # independent observations with noise sigma = icp_distance.
         info = np.asarray(raw) * (min(n_corr, p.information_points) / n_corr) / (p.icp_distance**2)
+    color_agreement = None
+    if use_colors and n_corr > 0:
+        corr = np.asarray(icp.correspondence_set)
+        diff = np.abs(np.asarray(src_fine.colors)[corr[:, 0]] - np.asarray(tgt_fine.colors)[corr[:, 1]]).mean(1)
+        color_agreement = float((diff <= p.color_tolerance).mean())
     dT = np.linalg.inv(T_coarse) @ T
     correction_m, correction_deg = float(np.linalg.norm(dT[:3, 3])), rotation_angle_deg(dT[:3, :3])
     reasons = []
@@ -133,7 +163,11 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
         reasons.append(f"fitness {icp.fitness:.3f} < {p.min_fitness}")
     if icp.inlier_rmse > p.max_inlier_rmse:
         reasons.append(f"inlier RMSE {icp.inlier_rmse:.4f} > {p.max_inlier_rmse}")
-    if correction_m > p.max_icp_correction_m or correction_deg > p.max_icp_correction_deg:
+    # Without colours, a large ICP move from RANSAC is a sign of sliding into a wrong minimum. With
+    # colours the final pose is verified directly, and RANSAC on coarse voxels is often this far off.
+    if not use_colors and (correction_m > p.max_icp_correction_m or correction_deg > p.max_icp_correction_deg):
         reasons.append(f"ICP moved {correction_m:.3f} m / {correction_deg:.1f} deg from RANSAC")
+    if use_colors and (color_agreement or 0.0) < p.min_color_agreement:
+        reasons.append(f"colour agreement {color_agreement or 0.0:.2f} < {p.min_color_agreement}")
     return RegistrationResult(T, float(icp.fitness), float(icp.inlier_rmse), float(ransac.fitness), n_corr, info,
-                              not reasons, "; ".join(reasons) or "ok", time.perf_counter() - t0)
+                              not reasons, "; ".join(reasons) or "ok", time.perf_counter() - t0, color_agreement)

@@ -1,0 +1,310 @@
+"""Coarse merge of submaps into one Gaussian map, and its brief refinement (DESIGN §5, paper §3.3).
+
+Frames. A submap's Gaussians and keyframe poses are in its agent's own frame. The pose graph gives
+each merged submap's anchor pose in the merged frame, M = T_merged_anchor; with A = T_agent_anchor
+the submap's correction is
+
+    C = M @ inv(A)        (maps agent-frame points of this submap into the merged frame)
+
+Merge: means' = R_C means + t_C, quats' = q_C ⊗ quats (the Gaussian's rotation becomes R_C R; the
+Hamilton product on wxyz quaternions, not the xyzw mix-up of the authors' code), scales, opacity
+and colour unchanged. Submaps without a merged pose (agents not connected to the reference agent)
+are excluded and reported.
+
+Refine: a few hundred steps on colours and positions (opacities too if asked: lr_opacity > 0).
+The server has no camera images (unless the user enables sending them), so the targets are each
+submap's own renders: its own Gaussians at its own keyframe poses in its agent frame, computed
+once. One keyframe per step, every keyframe once per pass in a random order, so that a few hundred
+steps cover all views evenly. The merged model is rendered at the same keyframe's corrected pose
+C @ T_agent_keyframe and compared with L1 colour + L1 depth on the pixels the submap itself covers
+(target alpha >= target_min_alpha): elsewhere the target is just black background, and other
+submaps' Gaussians there are right, not wrong. Why refine at all: concatenated submaps overlap,
+and each submap's Gaussians were fitted only to its own keyframes, so outside them they occlude
+the others (measured on the demo scene: one agent's own submaps merged in its own frame drop from
+33.4 to 27.6 dB PSNR at its keyframes; 300 steps bring the two-agent map back to 31.8 dB). To keep
+a CPU step cheap, each view renders only the merged Gaussians inside its (widened) frustum, chosen
+once.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.gaussians.model import PARAM_NAMES, sh_to_rgb
+from cokoslam.geometry.se3 import invert, rotmat_to_quat_wxyz
+from cokoslam.transport.messages import SubmapMessage
+from cokoslam.types import Intrinsics
+
+log = logging.getLogger(__name__)
+
+NodeId = tuple[int, int]  # (agent, submap)
+
+
+# ----------------------------------------------------------------------------------------------
+# coarse merge
+# ----------------------------------------------------------------------------------------------
+def quat_multiply_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a ⊗ b of wxyz quaternions [..., 4] (broadcasting)."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
+
+
+def submap_correction(T_merged_anchor: np.ndarray, T_agent_anchor: np.ndarray) -> np.ndarray:
+    """C = T_merged_anchor @ inv(T_agent_anchor): agent-frame points of the submap -> merged frame."""
+    return np.asarray(T_merged_anchor, np.float64) @ invert(np.asarray(T_agent_anchor, np.float64))
+
+
+def transform_raw(raw: dict[str, np.ndarray], C: np.ndarray) -> dict[str, np.ndarray]:
+    """Raw Gaussian parameters moved by the rigid transform C (float32 out, float64 inside)."""
+    R, t = C[:3, :3], C[:3, 3]
+    q_C = rotmat_to_quat_wxyz(R)
+    means = np.asarray(raw["means"], np.float64) @ R.T + t
+    quats = quat_multiply_np(q_C[None], np.asarray(raw["quats"], np.float64))  # unit q_C: norms kept
+    out = {k: np.array(v, dtype=np.float32) for k, v in raw.items()}
+    out["means"] = means.astype(np.float32)
+    out["quats"] = quats.astype(np.float32)
+    return out
+
+
+@dataclass
+class MergeResult:
+    gaussians: dict[str, np.ndarray]  # raw parameters in the merged frame
+    source: np.ndarray  # [N] int: index into `included` of the submap each Gaussian came from
+    included: list[NodeId]
+    excluded: list[NodeId]  # submaps of unmerged agents
+    corrections: dict[NodeId, np.ndarray]  # C per included submap
+    dropped_low_opacity: int
+    seconds: float
+
+
+def merge_submaps(
+    submaps: list[SubmapMessage],
+    merged_anchor_poses: dict[NodeId, np.ndarray],
+    min_opacity: float,
+    progress: bool = False,
+) -> MergeResult:
+    """Move each submap with a merged pose by its correction, concatenate, drop opacity < min_opacity."""
+    t0 = time.perf_counter()
+    parts, sources, included, excluded, corrections = [], [], [], [], {}
+    dropped = 0
+    logit_min = float(np.log(min_opacity / (1 - min_opacity))) if min_opacity > 0 else -np.inf
+    for msg in tqdm(submaps, desc="merge", unit="submap", disable=not progress, dynamic_ncols=True):
+        node = (msg.agent_id, msg.submap_id)
+        if node not in merged_anchor_poses:
+            excluded.append(node)
+            continue
+        C = submap_correction(merged_anchor_poses[node], msg.anchor_pose)
+        moved = transform_raw(msg.gaussians, C)
+        keep = moved["opacity_logits"] >= logit_min
+        dropped += int((~keep).sum())
+        parts.append({k: v[keep] for k, v in moved.items()})
+        sources.append(np.full(int(keep.sum()), len(included), dtype=np.int64))
+        included.append(node)
+        corrections[node] = C
+    if parts:
+        gaussians = {k: np.concatenate([p[k] for p in parts], 0) for k in PARAM_NAMES}
+        source = np.concatenate(sources)
+    else:
+        gaussians = {k: np.zeros((0, 3) if k in ("means", "log_scales", "f_dc") else (0, 4) if k == "quats" else (0,), np.float32) for k in PARAM_NAMES}
+        source = np.zeros(0, np.int64)
+    if excluded:
+        log.info("merge: excluded %d submaps of unmerged agents: %s", len(excluded), excluded)
+    log.info("merge: %d submaps, %d Gaussians (%d dropped below opacity %.3g)", len(included), len(source), dropped, min_opacity)
+    return MergeResult(gaussians, source, included, excluded, corrections, dropped, time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------------------------
+# refinement
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RefineParams:
+    iterations: int
+    lr_means: float
+    lr_colors: float
+    prune_opacity: float
+    lambda_depth: float = 1.0
+    target_min_alpha: float = 0.9
+    lr_opacity: float = 0.0  # 0 = opacities fixed (the paper refines colour and position only)
+    frustum_margin: float = 0.1  # metres of slack around each view's frustum when pre-selecting Gaussians
+    eval_views: int = 16  # views for the before/after PSNR against the targets (0 = skip)
+    seed: int = 0
+
+
+@dataclass
+class RefineView:
+    """One target: a submap's own render at one of its keyframes, and the corrected pose to render the map at."""
+
+    node: NodeId
+    frame_index: int
+    intrinsics: Intrinsics
+    viewmat: torch.Tensor  # [4, 4] world-to-camera in the merged frame (inverse of C @ T_agent_keyframe)
+    rgb: torch.Tensor  # [H, W, 3]
+    depth: torch.Tensor  # [H, W] expected depth sum w z (as the rasterizer returns it)
+    mask: torch.Tensor  # [H, W] bool: target alpha >= target_min_alpha
+    subset: torch.Tensor | None = None  # [M] int64 indices of merged Gaussians in the widened frustum
+
+
+def _torch_params(raw: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """float32 tensor copies (never views: the optimiser updates them in place)."""
+    return {k: torch.tensor(np.asarray(v), dtype=torch.float32) for k, v in raw.items()}
+
+
+def _render(p: dict[str, torch.Tensor], intr: Intrinsics, viewmat: torch.Tensor, cfg: RenderConfig, subset: torch.Tensor | None = None):
+    if subset is not None:
+        p = {k: v[subset] for k, v in p.items()}
+    return render_gaussians(p["means"], p["quats"], torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"]), sh_to_rgb(p["f_dc"]),
+                            intr, viewmat, cfg)
+
+
+@torch.no_grad()
+def refine_targets(
+    submaps: list[SubmapMessage],
+    corrections: dict[NodeId, np.ndarray],
+    render_cfg: RenderConfig,
+    target_min_alpha: float,
+    progress: bool = False,
+) -> list[RefineView]:
+    """Each included submap's own renders at its keyframes (agent frame), computed once."""
+    views = []
+    todo = [m for m in submaps if (m.agent_id, m.submap_id) in corrections]
+    bar = tqdm(total=sum(len(m.keyframe_ids) for m in todo), desc="refine targets", unit="view", disable=not progress, dynamic_ncols=True)
+    for msg in todo:
+        node = (msg.agent_id, msg.submap_id)
+        p = _torch_params(msg.gaussians)
+        C = corrections[node]
+        for frame_index, T_wc in zip(msg.keyframe_ids.tolist(), msg.keyframe_poses):
+            out = _render(p, msg.intrinsics, torch.as_tensor(invert(T_wc), dtype=torch.float32), render_cfg)
+            viewmat = torch.as_tensor(invert(C @ T_wc), dtype=torch.float32)
+            views.append(RefineView(node, int(frame_index), msg.intrinsics, viewmat, out.rgb.clone(), out.depth.clone(), out.alpha >= target_min_alpha))
+            bar.update()
+    bar.close()
+    return views
+
+
+def frustum_subset(means: np.ndarray, max_scale: np.ndarray, view: RefineView, margin: float) -> torch.Tensor:
+    """Indices of Gaussians whose centre, widened by 3 sigma + margin, may land in the view's image."""
+    V = view.viewmat.double().numpy()
+    cam = means @ V[:3, :3].T + V[:3, 3]
+    z = cam[:, 2]
+    r = 3.0 * max_scale + margin
+    zc = np.maximum(z, 1e-3)
+    K = view.intrinsics
+    u = K.fx * cam[:, 0] / zc + K.cx
+    v = K.fy * cam[:, 1] / zc + K.cy
+    ru, rv = K.fx * r / zc, K.fy * r / zc
+    ok = (z + r > 0.01) & (u + ru >= -0.5) & (u - ru <= K.width - 0.5) & (v + rv >= -0.5) & (v - rv <= K.height - 0.5)
+    ok |= np.abs(z) <= r  # straddling the camera plane: the footprint test above is meaningless, keep them
+    return torch.from_numpy(np.flatnonzero(ok))
+
+
+def view_loss(p: dict[str, torch.Tensor], view: RefineView, render_cfg: RenderConfig, lambda_depth: float) -> torch.Tensor:
+    out = _render(p, view.intrinsics, view.viewmat, render_cfg, view.subset)
+    m = view.mask
+    n = m.sum().clamp_min(1)
+    color = ((out.rgb - view.rgb).abs().sum(-1) * m).sum() / (3 * n)
+    depth = ((out.depth - view.depth).abs() * m).sum() / n
+    return color + lambda_depth * depth
+
+
+@torch.no_grad()
+def target_psnr(raw: dict[str, np.ndarray], views: list[RefineView], render_cfg: RenderConfig) -> float:
+    """Mean PSNR of the model against the targets on the targets' masks (the refinement's own objective)."""
+    if not views:
+        return float("nan")
+    p = _torch_params(raw)
+    vals = []
+    for v in views:
+        out = _render(p, v.intrinsics, v.viewmat, render_cfg)
+        m = v.mask
+        if not bool(m.any()):
+            continue
+        mse = float(((out.rgb.clamp(0, 1) - v.rgb.clamp(0, 1)) ** 2)[m].mean())
+        vals.append(float("inf") if mse == 0 else -10.0 * np.log10(mse))
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+@dataclass
+class RefineResult:
+    gaussians: dict[str, np.ndarray]
+    iterations: int
+    pruned: int
+    psnr_before: float | None
+    psnr_after: float | None
+    final_loss: float
+    seconds: float
+    eval_views: list[RefineView] = field(default_factory=list, repr=False)
+
+
+def refine(
+    gaussians: dict[str, np.ndarray],
+    views: list[RefineView],
+    params: RefineParams,
+    render_cfg: RenderConfig,
+    progress: bool = False,
+) -> RefineResult:
+    """Optimise colours (f_dc) and positions (and opacities if lr_opacity > 0) against the submap
+    renders; prune opacity < prune_opacity at the end. The input arrays are not modified."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(params.seed)
+    eval_views = []
+    if params.eval_views > 0 and views:
+        idx = np.unique(np.linspace(0, len(views) - 1, min(params.eval_views, len(views))).round().astype(int))
+        eval_views = [views[i] for i in idx]
+    before = target_psnr(gaussians, eval_views, render_cfg) if eval_views else None
+
+    p = _torch_params(gaussians)
+    n = len(p["means"])
+    last = float("nan")
+    if params.iterations > 0 and views and n > 0:
+        means_np = gaussians["means"].astype(np.float64)
+        max_scale = np.exp(gaussians["log_scales"].astype(np.float64)).max(1)
+        for v in views:
+            v.subset = frustum_subset(means_np, max_scale, v, params.frustum_margin)
+        groups = [{"params": [p["means"]], "lr": params.lr_means}, {"params": [p["f_dc"]], "lr": params.lr_colors}]
+        if params.lr_opacity > 0:
+            groups.append({"params": [p["opacity_logits"]], "lr": params.lr_opacity})
+        for g in groups:
+            g["params"][0].requires_grad_(True)
+        opt = torch.optim.Adam(groups, eps=1e-15)
+        bar = tqdm(range(params.iterations), desc="refine", unit="it", disable=not progress, dynamic_ncols=True)
+        order: list[int] = []
+        for it in bar:
+            if not order:  # one keyframe per step, every view once per pass (random order): even coverage
+                order = rng.permutation(len(views)).tolist()
+            v = views[order.pop()]
+            if v.subset is not None and len(v.subset) == 0:
+                continue
+            loss = view_loss(p, v, render_cfg, params.lambda_depth)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            last = float(loss.detach())
+            if it % 20 == 0:
+                bar.set_postfix(loss=f"{last:.4f}")
+        for v in views:
+            v.subset = None
+    out = {k: t.detach().numpy().astype(np.float32).copy() for k, t in p.items()}
+    logit_min = float(np.log(params.prune_opacity / (1 - params.prune_opacity))) if params.prune_opacity > 0 else -np.inf
+    keep = out["opacity_logits"] >= logit_min
+    pruned = int((~keep).sum())
+    out = {k: v[keep] for k, v in out.items()}
+    after = target_psnr(out, eval_views, render_cfg) if eval_views else None
+    log.info("refine: %d iterations over %d views, loss %.4f, target PSNR %s -> %s dB, pruned %d", params.iterations, len(views), last,
+             "n/a" if before is None else f"{before:.2f}", "n/a" if after is None else f"{after:.2f}", pruned)
+    return RefineResult(out, params.iterations, pruned, before, after, last, time.perf_counter() - t0, eval_views)

@@ -1,0 +1,151 @@
+"""The server as a network node (`coko server`): receive, store, acknowledge, merge, answer.
+
+Two threads, so that a slow registration never delays an acknowledgement:
+  network (this thread; Zenoh callbacks only enqueue): message -> decode + validate
+    (SubmapStore.put; a bad message is logged with its reason and counted, and the server carries
+    on) -> atomic write to the store -> acknowledge -> new submaps go to the pipeline queue;
+  pipeline worker: the incremental pipeline per submap (loop detection, registration, pose graph).
+When every expected agent has said `done`, all of its submaps are in and the worker is idle:
+final solve, merge, refine, write the map and trajectories, send each agent its pose corrections.
+
+`resume=True` re-reads the store first (after a crash): the submaps in it go through the pipeline
+again, and agents whose messages were never acknowledged resend them (deduplicated on arrival).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cokoslam.agent.run import write_atomic
+from cokoslam.config.schema import CokoConfig
+from cokoslam.transport.messages import AckMessage, DoneMessage, HeartbeatMessage, SubmapMessage
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServerState:
+    """What the server has seen, per agent; written to server_status.json for progress displays."""
+
+    submaps: dict[int, set[int]] = field(default_factory=dict)
+    done: dict[int, DoneMessage] = field(default_factory=dict)
+    last_seen: dict[int, float] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+    duplicates: int = 0
+    loops_proposed: int = 0
+    loops_accepted: int = 0
+    stage: str = "waiting"
+
+    def complete(self, expect: int | None) -> bool:
+        agents = set(self.submaps) | set(self.done)
+        if not agents or (expect is not None and len(self.done) < expect):
+            return False
+        return all(a in self.done and len(self.submaps.get(a, ())) >= self.done[a].n_submaps for a in agents)
+
+    def as_dict(self) -> dict:
+        return {"stage": self.stage, "submaps": {str(a): len(s) for a, s in sorted(self.submaps.items())},
+                "done": sorted(self.done), "rejected": self.rejected, "duplicates": self.duplicates,
+                "loops_proposed": self.loops_proposed, "loops_accepted": self.loops_accepted}
+
+
+def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False, expect: int | None = None,
+               run_id: str | None = None, progress: bool = True, idle_timeout_s: float | None = None) -> dict:
+    """Serve until every agent is done; returns the server summary (also in out_dir/server.json)."""
+    from cokoslam.server.pipeline import ServerPipeline
+    from cokoslam.server.store import SubmapStore
+    from cokoslam.transport.wire import WireError
+    from cokoslam.transport.zenoh_link import ServerLink
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    store = SubmapStore(out_dir / "store")
+    pipeline = ServerPipeline.from_config(cfg, out_dir, progress=progress)
+    state = ServerState()
+    status_path = out_dir / "server_status.json"
+
+    work: queue.Queue[SubmapMessage | None] = queue.Queue()
+    failure: list[BaseException] = []
+
+    def worker() -> None:
+        while (msg := work.get()) is not None:
+            try:
+                state.stage = f"registering agent {msg.agent_id} submap {msg.submap_id}"
+                for rec in pipeline.add_submap(msg):
+                    state.loops_proposed += 1
+                    state.loops_accepted += bool(rec.accepted)
+            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+                failure.append(exc)
+                return
+            finally:
+                work.task_done()
+            state.stage = "waiting"
+
+    def ingest(msg: SubmapMessage) -> None:
+        state.submaps.setdefault(msg.agent_id, set()).add(msg.submap_id)
+        work.put(msg)
+
+    thread = threading.Thread(target=worker, name="coko-server-pipeline", daemon=True)
+    thread.start()
+    if resume:
+        submaps, done = store.load()
+        log.info("resuming from %s: %d submaps, %d agents done", store.folder, len(submaps), len(done))
+        for msg in submaps:
+            ingest(msg)
+        state.done.update(done)
+
+    with ServerLink(listen, run_id=run_id) as link:
+        log.info("server listening on %s (run %s), writing to %s", listen, run_id or "any", out_dir)
+        last_activity = time.monotonic()
+        while not (state.complete(expect) and work.unfinished_tasks == 0):
+            if failure:
+                raise failure[0]
+            write_atomic(status_path, json.dumps(state.as_dict()).encode())
+            item = link.next_message(timeout_s=0.5)
+            if item is None:
+                if idle_timeout_s is not None and time.monotonic() - last_activity > idle_timeout_s:
+                    raise TimeoutError(f"server: no message for {idle_timeout_s:.0f} s and not every agent is done ({state.as_dict()})")
+                continue
+            last_activity = time.monotonic()
+            key, data = item
+            try:
+                msg, is_new = store.put(data, key=key)
+            except WireError as exc:
+                state.rejected[exc.reason] = state.rejected.get(exc.reason, 0) + 1
+                log.warning("rejected a message on %s: %s", key, exc)
+                continue
+            if isinstance(msg, SubmapMessage):
+                link.send_ack(AckMessage(msg.run_id, msg.agent_id, msg.submap_id, store.content_hash(data)))
+                if is_new:
+                    ingest(msg)
+                else:
+                    state.duplicates += 1
+            elif isinstance(msg, DoneMessage):
+                link.send_ack(AckMessage(msg.run_id, msg.agent_id, -1, store.content_hash(data)))
+                state.done[msg.agent_id] = msg
+                log.info("agent %d done: %d submaps, %d frames", msg.agent_id, msg.n_submaps, msg.frames)
+            elif isinstance(msg, HeartbeatMessage):
+                state.last_seen[msg.agent_id] = time.time()
+            else:
+                state.rejected["unexpected_kind"] = state.rejected.get("unexpected_kind", 0) + 1
+                log.warning("ignored a %s message from %s (agents do not send those)", msg.kind, key)
+
+        work.put(None)
+        thread.join()
+        if failure:
+            raise failure[0]
+        state.stage = "merging"
+        write_atomic(status_path, json.dumps(state.as_dict()).encode())
+        summary = pipeline.finish()
+        for agent_id in sorted(state.done):
+            link.send_poses(pipeline.pose_corrections(agent_id))
+        summary["transport"] = {"rejected": state.rejected, "duplicates": state.duplicates, "sent": link.bytes_report()}
+        write_atomic(out_dir / "server.json", json.dumps(summary, indent=1).encode())
+        state.stage = "finished"
+        write_atomic(status_path, json.dumps(state.as_dict()).encode())
+        time.sleep(1.0)  # let Zenoh flush the pose corrections before the session closes
+    return summary

@@ -1,0 +1,384 @@
+"""The server's incremental pipeline (DESIGN §2, §5): loops, registration, pose graph, merge, outputs.
+
+Every submap that arrives (`add_submap`, a decoded SubmapMessage) is stored in memory, becomes a
+pose-graph node, and is compared with every stored submap by keyframe descriptors; each proposed
+pair is registered from the two submaps' clouds with no initial pose, accepted loops become loop
+edges, and the pose graph is re-solved when a loop was accepted. `finish` solves once more, merges
+the connected agents' submaps, refines the merged map briefly and writes the run's server outputs.
+
+Frames and directions (the conventions every piece here relies on):
+- Agent frame: an agent's own world, its first camera at the origin. A submap's Gaussians and its
+  keyframe poses T_agent_keyframe (camera-to-agent-world) are in it; its anchor A = T_agent_anchor
+  is the pose of its first keyframe.
+- Merged frame: the reference agent's frame, the reference agent being the smallest agent id.
+  Node pose M = T_merged_anchor (PoseGraph); the reference agent's first node is fixed at its own A.
+- Loop edge (source S = the newly arrived submap, target T = the stored one it was matched with):
+  `register(cloud_S, cloud_T)` returns T_target_source with p_anchorT = T_target_source p_anchorS
+  (clouds are in their anchor camera frames, server/clouds.py), so the edge says
+  M_S = M_T @ T_target_source, exactly what `LoopEdge(S, T, T_target_source, info)` means.
+- Correction of submap s: C_s = M_s @ inv(A_s), agent-frame -> merged-frame. Merged keyframe pose:
+  C_s @ T_agent_keyframe. agent_to_merged[a] = C of agent a's first submap (whose anchor is the
+  agent's origin), i.e. the estimated T_merged_agentframe.
+Unmerged agents (no chain of accepted loops to the reference agent) get no pose: their submaps are
+left out of the map and their correction messages carry no poses (merged = False).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from cokoslam.agent.rendering import RenderConfig
+from cokoslam.gaussians.ply import write_ply
+from cokoslam.server.clouds import submap_colored_cloud, voxel_downsample
+from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
+from cokoslam.server.merge import RefineParams, merge_submaps, refine, refine_targets
+from cokoslam.server.pose_graph import LoopEdge, PoseGraph, PoseGraphResult
+from cokoslam.server.registration import RegistrationParams, register
+from cokoslam.transport.messages import PoseCorrectionMessage, SubmapMessage
+
+log = logging.getLogger(__name__)
+
+NodeId = tuple[int, int]  # (agent, submap)
+SERVER_JSON_SCHEMA = 1
+TIMING_KEYS = ("loop_detection", "registration", "pose_graph", "merge", "refine", "total")
+REFERENCE_POINT_SPACING_M = 2.5 / 600.0  # Replica at full resolution: median depth / fx
+REFERENCE_VOXEL_M = 0.02  # the reference registration voxel (RegistrationConfig.voxel_size at scene_scale 1)
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    rule: Literal["percentile", "nearest"] = "percentile"
+    percentile: float = 50.0
+    nearest_min_cos: float = 0.95
+    skip_adjacent: bool = True
+    max_candidates: int = 3
+
+
+@dataclass(frozen=True)
+class PoseGraphParams:
+    robust_kernel: str = "cauchy"
+    kernel_scale: float = 1.0
+    odometry_sigma_rot: float = 0.01
+    odometry_sigma_trans: float = 0.02
+    max_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class ServerParams:
+    loop: LoopParams
+    registration: RegistrationParams  # already scaled by the scene scale
+    rd_min_alpha: float
+    pose_graph: PoseGraphParams
+    merge_min_opacity: float
+    refine: RefineParams
+    cloud_views: int = 8  # rd: keyframe renders fused into a submap's cloud (1 = the anchor view only, the paper)
+    rd_normalize_depth: bool = False  # rd: divide rendered depth by alpha (see server/clouds.py for why not by default)
+    use_colors: bool = True  # colour check in registration where clouds have colours (rd, pcd)
+
+
+def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | None = None) -> ServerParams:
+    """The factory: the only place that reads the config sections of the server.
+
+    `refine_iterations` / `cloud_views` override merge.refine_iterations / registration.rd_views
+    (tests and benchmarks use small values)."""
+    s, r, g, m = cfg.server, cfg.registration, cfg.pose_graph, cfg.merge
+    loop = LoopParams(s.loop_rule, s.loop_percentile, s.loop_nearest_min_cos, s.skip_adjacent, s.max_candidates_per_submap)
+    reg = RegistrationParams(
+        voxel_size=r.voxel_size, normal_radius=r.normal_radius, fpfh_radius=r.fpfh_radius, ransac_distance=r.ransac_distance,
+        ransac_iterations=r.ransac_iterations, ransac_confidence=r.ransac_confidence, edge_length_ratio=r.edge_length_ratio,
+        icp_distance=r.icp_distance, icp_iterations=r.icp_iterations, min_fitness=r.min_fitness, max_inlier_rmse=r.max_inlier_rmse,
+        color_tolerance=r.color_tolerance, min_color_agreement=r.min_color_agreement, seed=cfg.seed,
+    ).scaled(r.scene_scale)
+    graph = PoseGraphParams(g.robust_kernel, g.kernel_scale, g.odometry_sigma_rot, g.odometry_sigma_trans, g.max_iterations)
+    iterations = m.refine_iterations if refine_iterations is None else refine_iterations
+    ref = RefineParams(iterations=iterations, lr_means=m.refine_lr_means, lr_colors=m.refine_lr_colors, prune_opacity=m.prune_opacity,
+                       lr_opacity=m.refine_lr_opacities, seed=cfg.seed)
+    return ServerParams(loop, reg, r.rd_min_alpha, graph, m.min_opacity, ref, cloud_views=r.rd_views if cloud_views is None else cloud_views,
+                        use_colors=r.color_check, rd_normalize_depth=r.rd_normalize_depth)
+
+
+@dataclass
+class LoopRecord:
+    """One proposed loop and what became of it (a row of server.json's "loops")."""
+
+    source: NodeId
+    target: NodeId
+    score: float
+    accepted: bool
+    reason: str
+    fitness: float | None = None
+    inlier_rmse: float | None = None
+    robust_weight: float | None = None  # from the latest pose-graph solve (accepted loops only)
+    seconds: float = 0.0
+    color_agreement: float | None = None
+    T_target_source: np.ndarray | None = field(default=None, repr=False)  # p_anchorT = T p_anchorS (also kept when rejected, for diagnosis)
+
+    def to_json(self) -> dict:
+        def num(x: float | None) -> float | None:
+            return None if x is None or not np.isfinite(x) else round(float(x), 6)
+
+        return {
+            "source": list(self.source), "target": list(self.target), "score": round(float(self.score), 6),
+            "accepted": self.accepted, "reason": self.reason, "fitness": num(self.fitness), "inlier_rmse": num(self.inlier_rmse),
+            "robust_weight": num(self.robust_weight), "seconds": round(self.seconds, 4), "color_agreement": num(self.color_agreement),
+            "T_target_source": None if self.T_target_source is None else _mat(self.T_target_source),
+        }
+
+
+def _mat(T: np.ndarray) -> list[list[float]]:
+    return [[float(x) for x in row] for row in np.asarray(T)]
+
+
+def _unit_rows(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, np.float64)
+    return a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+
+
+class ServerPipeline:
+    """The server's state and work, fed with decoded submaps; thread-safe (one lock)."""
+
+    def __init__(self, cfg_or_params, out_dir: Path, render_cfg: RenderConfig | None = None, progress: bool = True) -> None:
+        """`cfg_or_params`: a CokoConfig (read once, by `server_params`) or ready ServerParams."""
+        if isinstance(cfg_or_params, ServerParams):
+            params = cfg_or_params
+        else:
+            params = server_params(cfg_or_params)
+            if render_cfg is None:
+                from cokoslam.agent.agent import render_config
+
+                render_cfg = render_config(cfg_or_params)
+        self.p = params
+        self.out_dir = Path(out_dir)
+        self.render_cfg = RenderConfig() if render_cfg is None else render_cfg
+        self.progress = progress
+        g = params.pose_graph
+        self.graph = PoseGraph(g.robust_kernel, g.kernel_scale, g.odometry_sigma_rot, g.odometry_sigma_trans, g.max_iterations)
+        self.submaps: dict[NodeId, SubmapMessage] = {}
+        self.order: list[NodeId] = []  # arrival order
+        self.descriptors: dict[NodeId, SubmapDescriptors] = {}
+        self.clouds: dict[NodeId, tuple[np.ndarray, np.ndarray | None]] = {}  # points, colours
+        self.loops: list[LoopRecord] = []
+        self.timing = {k: 0.0 for k in TIMING_KEYS}
+        self.run_id: str | None = None
+        self.mode: str | None = None
+        self._result: PoseGraphResult | None = None
+        self._dirty = True
+        self._lock = threading.RLock()
+
+    @classmethod
+    def from_config(cls, cfg, out_dir: Path, render_cfg: RenderConfig | None = None, progress: bool = True, **overrides) -> "ServerPipeline":
+        """Build from a CokoConfig; `overrides` go to `server_params` (refine_iterations, cloud_views)."""
+        if render_cfg is None:
+            from cokoslam.agent.agent import render_config
+
+            render_cfg = render_config(cfg)
+        return cls(server_params(cfg, **overrides), out_dir, render_cfg, progress)
+
+    # ----- incremental part ---------------------------------------------------------------------
+    @property
+    def reference_agent(self) -> int | None:
+        return min((a for a, _ in self.submaps), default=None)
+
+    def cloud(self, node: NodeId) -> tuple[np.ndarray, np.ndarray | None]:
+        """The registration cloud (points, colours or None) of a stored submap in its anchor camera
+        frame, computed once and kept at the finest ICP resolution (a quarter of the coarse voxel)."""
+        if node not in self.clouds:
+            msg = self.submaps[node]
+            pts, cols = submap_colored_cloud(msg, self.render_cfg, self.p.rd_min_alpha, self.p.cloud_views, self.p.rd_normalize_depth)
+            if not self.clouds and len(pts):
+                self._log_density(pts, msg.intrinsics.fx)
+            self.clouds[node] = voxel_downsample(pts, cols if self.p.use_colors else None, self.p.registration.voxel_size / 4)
+        return self.clouds[node]
+
+    def _log_density(self, pts: np.ndarray, fx: float) -> None:
+        """Say once how the clouds' point spacing compares with the reference the metric parameters
+        were tuned for (Replica: about 4 mm at 2.5 m depth and fx = 600), i.e. which scene_scale fits."""
+        spacing = float(np.median(pts[:, 2])) / fx
+        suggested = spacing / REFERENCE_POINT_SPACING_M
+        voxel = self.p.registration.voxel_size
+        level = logging.WARNING if not 0.5 < voxel / (REFERENCE_VOXEL_M * suggested) < 2.0 else logging.INFO
+        log.log(level, "registration clouds: point spacing ~%.1f mm at the median depth; the reference parameters fit a "
+                "scene_scale of ~%.1f here (voxel %.3f m now)", 1000 * spacing, suggested, voxel)
+
+    def add_submap(self, msg: SubmapMessage) -> list[LoopRecord]:
+        """Store a submap, find and register its loop candidates, re-solve if a loop was accepted.
+
+        Returns the records of the loops proposed for this submap (accepted or not)."""
+        with self._lock:
+            node = (msg.agent_id, msg.submap_id)
+            if node in self.submaps:
+                log.warning("submap %s received again: ignored (the store deduplicates by content)", node)
+                return []
+            if self.run_id is None:
+                self.run_id, self.mode = msg.run_id, msg.mode
+            elif msg.run_id != self.run_id or msg.mode != self.mode:
+                log.warning("submap %s: run %r mode %s differs from the first submap's run %r mode %s", node, msg.run_id, msg.mode,
+                            self.run_id, self.mode)
+            stored = [self.descriptors[n] for n in self.order]
+            self.submaps[node] = msg
+            self.order.append(node)
+            self.descriptors[node] = SubmapDescriptors(msg.agent_id, msg.submap_id, _unit_rows(msg.keyframe_features))
+            self.graph.add_submap(msg.agent_id, msg.submap_id, msg.anchor_pose)
+            self._dirty = True
+
+            t0 = time.perf_counter()
+            lp = self.p.loop
+            cands = detect_loops(self.descriptors[node], stored, lp.rule, lp.percentile, lp.nearest_min_cos, lp.skip_adjacent, lp.max_candidates)
+            self.timing["loop_detection"] += time.perf_counter() - t0
+            log.info("submap %s: %d Gaussians, %d keyframes, %d loop candidates %s", node, msg.n_gaussians, len(msg.keyframe_ids),
+                     len(cands), [c.target for c in cands])
+
+            records = []
+            for c in cands:
+                records.append(self._register(c.source, c.target, c.score))
+            self.loops.extend(records)
+            if any(r.accepted for r in records):
+                self.solve()
+            return records
+
+    def _register(self, source: NodeId, target: NodeId, score: float) -> LoopRecord:
+        t0 = time.perf_counter()
+        log.info("loop proposed %s -> %s (score %.4f)", source, target, score)
+        try:
+            (cs, col_s), (ct, col_t) = self.cloud(source), self.cloud(target)
+        except ValueError as exc:
+            seconds = time.perf_counter() - t0
+            self.timing["registration"] += seconds
+            log.warning("loop %s -> %s rejected: no cloud (%s)", source, target, exc)
+            return LoopRecord(source, target, score, False, f"no cloud: {exc}", seconds=seconds)
+        res = register(cs, ct, self.p.registration, col_s, col_t)
+        seconds = time.perf_counter() - t0
+        self.timing["registration"] += seconds
+        rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds,
+                         res.color_agreement, res.T_target_source)
+        if res.accepted:
+            self.graph.add_loop(LoopEdge(source, target, res.T_target_source, res.information))
+            self._dirty = True
+            log.info("loop %s -> %s accepted: fitness %.3f, RMSE %.4f, %d correspondences, colour agreement %s, %.1f s", source, target,
+                     res.fitness, res.inlier_rmse, res.n_correspondences, "n/a" if res.color_agreement is None else f"{res.color_agreement:.2f}",
+                     seconds)
+        else:
+            log.info("loop %s -> %s rejected: %s (fitness %.3f, RANSAC fitness %.3f, colour agreement %s, %.1f s)", source, target,
+                     res.reason, res.fitness, res.ransac_fitness, "n/a" if res.color_agreement is None else f"{res.color_agreement:.2f}", seconds)
+        return rec
+
+    def solve(self) -> PoseGraphResult:
+        """Solve the pose graph (cached until a submap or loop is added)."""
+        with self._lock:
+            if self._result is not None and not self._dirty:
+                return self._result
+            t0 = time.perf_counter()
+            res = self.graph.solve(self.reference_agent)
+            self.timing["pose_graph"] += time.perf_counter() - t0
+            for rec in self.loops:
+                if rec.accepted:
+                    rec.robust_weight = res.loop_weights.get((rec.source, rec.target))
+            self._result, self._dirty = res, False
+            low = [(r.source, r.target, round(r.robust_weight, 3)) for r in self.loops if r.accepted and r.robust_weight is not None
+                   and r.robust_weight < 0.5]
+            log.info("pose graph: %d nodes, %d loops used, merged agents %s, unmerged %s%s", len(res.poses), res.loops_used,
+                     res.merged_agents, res.unmerged_agents, f", down-weighted loops {low}" if low else "")
+            return res
+
+    def corrections(self) -> dict[NodeId, np.ndarray]:
+        """C = T_merged_anchor @ inv(T_agent_anchor) of every merged submap."""
+        from cokoslam.server.merge import submap_correction
+
+        res = self.solve()
+        return {n: submap_correction(M, self.submaps[n].anchor_pose) for n, M in res.poses.items()}
+
+    def pose_corrections(self, agent_id: int) -> PoseCorrectionMessage:
+        """Corrected anchor poses of `agent_id`'s submaps in the merged frame (none when unmerged)."""
+        with self._lock:
+            res = self.solve()
+            subs = sorted(s for a, s in self.submaps if a == agent_id)
+            merged = agent_id in res.merged_agents
+            if merged:
+                ids = np.array(subs, dtype=np.int64)
+                poses = np.stack([res.poses[(agent_id, s)] for s in subs]).astype(np.float64)
+            else:
+                ids, poses = np.zeros(0, np.int64), np.zeros((0, 4, 4), np.float64)
+            return PoseCorrectionMessage(self.run_id or "", agent_id, ids, poses, merged)
+
+    # ----- final part ---------------------------------------------------------------------------
+    def finish(self) -> dict:
+        """Final solve, merge, refine, write map_coarse.ply, map.ply, trajectories/, server.json."""
+        from cokoslam.agent.run import write_tum
+
+        with self._lock:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            res = self.solve()
+            msgs = [self.submaps[n] for n in sorted(self.submaps)]
+
+            merged = merge_submaps(msgs, res.poses, self.p.merge_min_opacity, progress=self.progress)
+            self.timing["merge"] = merged.seconds
+            g = merged.gaussians
+            write_ply(self.out_dir / "map_coarse.ply", g["means"], g["quats"], g["log_scales"], g["opacity_logits"], g["f_dc"])
+
+            t0 = time.perf_counter()
+            views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress)
+            refined = refine(g, views, self.p.refine, self.render_cfg, progress=self.progress)
+            self.timing["refine"] = time.perf_counter() - t0
+            r = refined.gaussians
+            write_ply(self.out_dir / "map.ply", r["means"], r["quats"], r["log_scales"], r["opacity_logits"], r["f_dc"])
+
+            traj_dir = self.out_dir / "trajectories"
+            traj_dir.mkdir(exist_ok=True)
+            for agent in res.merged_agents:
+                frames, poses = self.merged_keyframe_poses(agent, merged.corrections)
+                write_tum(traj_dir / f"agent_{agent}.tum", [float(f) for f in frames], poses)
+
+            self.timing["total"] = sum(self.timing[k] for k in TIMING_KEYS if k != "total")
+            summary = self._summary(res, merged.corrections, sum(m.n_gaussians for m in msgs), len(merged.source), len(r["means"]))
+            summary["refine"] = {"iterations": refined.iterations, "views": len(views), "pruned": refined.pruned,
+                                 "target_psnr_before": refined.psnr_before, "target_psnr_after": refined.psnr_after}
+            (self.out_dir / "server.json").write_text(json.dumps(summary, indent=1))
+            log.info("server finished: merged %s, unmerged %s, %d -> %d Gaussians, %.1f s", res.merged_agents, res.unmerged_agents,
+                     len(merged.source), len(r["means"]), self.timing["total"])
+            return summary
+
+    def merged_keyframe_poses(self, agent: int, corrections: dict[NodeId, np.ndarray]) -> tuple[list[int], list[np.ndarray]]:
+        """Frame indices and merged-frame poses C_s @ T_agent_keyframe of an agent's keyframes, by frame."""
+        rows = []
+        for (a, s), msg in self.submaps.items():
+            if a != agent or (a, s) not in corrections:
+                continue
+            C = corrections[(a, s)]
+            rows += [(int(f), C @ T) for f, T in zip(msg.keyframe_ids.tolist(), msg.keyframe_poses)]
+        rows.sort(key=lambda r: r[0])
+        return [f for f, _ in rows], [T for _, T in rows]
+
+    def _summary(self, res: PoseGraphResult, corrections: dict[NodeId, np.ndarray], received: int, coarse: int, refined: int) -> dict:
+        agent_to_merged = {}
+        for agent in res.merged_agents:
+            first = min(s for a, s in self.submaps if a == agent)
+            agent_to_merged[str(agent)] = _mat(corrections[(agent, first)])
+        submaps = []
+        for node in sorted(self.submaps):
+            msg = self.submaps[node]
+            submaps.append({"agent": node[0], "submap": node[1], "gaussians": msg.n_gaussians, "keyframe_ids": msg.keyframe_ids.tolist(),
+                            "anchor_pose_agent": _mat(msg.anchor_pose),
+                            "anchor_pose_merged": _mat(res.poses[node]) if node in res.poses else None})
+        return {
+            "schema": SERVER_JSON_SCHEMA,
+            "run_id": self.run_id or "",
+            "mode": self.mode,
+            "reference_agent": self.reference_agent,
+            "merged_agents": list(res.merged_agents),
+            "unmerged_agents": list(res.unmerged_agents),
+            "loops": [r.to_json() for r in self.loops],
+            "loops_proposed": len(self.loops),
+            "loops_accepted": sum(r.accepted for r in self.loops),
+            "agent_to_merged": agent_to_merged,
+            "submaps": submaps,
+            "gaussians": {"received": received, "coarse": coarse, "refined": refined},
+            "timing_s": {k: round(self.timing[k], 4) for k in TIMING_KEYS},
+        }

@@ -1,0 +1,152 @@
+"""Coarse merge (positions and orientations moved by each submap's correction) and refinement."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from cokoslam.agent.rendering import RenderConfig
+from cokoslam.gaussians.model import rgb_to_sh
+from cokoslam.geometry.se3 import invert, make_pose, quat_wxyz_to_rotmat
+from cokoslam.server.merge import (
+    RefineParams,
+    merge_submaps,
+    quat_multiply_np,
+    refine,
+    refine_targets,
+    submap_correction,
+    target_psnr,
+    transform_raw,
+)
+from cokoslam.transport.messages import SubmapMessage
+from cokoslam.types import Intrinsics
+
+INTR = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
+
+
+def pose(euler_deg, t):
+    return make_pose(Rotation.from_euler("zyx", euler_deg, degrees=True).as_matrix(), np.asarray(t, float))
+
+
+def random_raw(n, rng, center=(0, 0, 3), spread=1.0, opacity_logit=3.0):
+    return {
+        "means": (np.asarray(center) + spread * rng.normal(size=(n, 3))).astype(np.float32),
+        "quats": rng.normal(size=(n, 4)).astype(np.float32) * 2.0,  # unnormalised on purpose
+        "log_scales": np.log(rng.uniform(0.02, 0.2, size=(n, 3))).astype(np.float32),
+        "opacity_logits": np.full(n, opacity_logit, np.float32),
+        "f_dc": rgb_to_sh(torch.from_numpy(rng.uniform(0, 1, size=(n, 3)))).numpy().astype(np.float32),
+    }
+
+
+def message(agent, submap, raw, poses):
+    k = len(poses)
+    return SubmapMessage(run_id="t", agent_id=agent, submap_id=submap, mode="rd", intrinsics=INTR, gaussians=raw,
+                         keyframe_ids=np.arange(k, dtype=np.int64) + 10 * submap, keyframe_poses=np.stack(poses).astype(np.float64),
+                         keyframe_features=np.eye(k, 8, dtype=np.float32))
+
+
+def test_quaternion_product_matches_rotation_matrices():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(5, 4)), rng.normal(size=(5, 4))
+    np.testing.assert_allclose(quat_wxyz_to_rotmat(quat_multiply_np(a, b)), quat_wxyz_to_rotmat(a) @ quat_wxyz_to_rotmat(b), atol=1e-10)
+
+
+def test_merge_moves_samples_of_each_gaussian_like_the_transform():
+    """A Gaussian is the distribution of mu + R(q) diag(s) z: the merged Gaussian must produce C x for the same z."""
+    rng = np.random.default_rng(1)
+    raw = random_raw(20, rng)
+    A = pose([30, -10, 5], [0.5, 0.2, -0.1])  # the submap's anchor in its agent frame
+    M = pose([160, 5, -20], [4.0, -3.0, 1.0])  # its anchor in the merged frame
+    C = submap_correction(M, A)
+    np.testing.assert_allclose(C @ A, M, atol=1e-12)
+    moved = transform_raw(raw, C)
+    z = rng.normal(size=(200, 3))
+    for i in range(len(raw["means"])):
+        s = np.exp(raw["log_scales"][i].astype(np.float64))
+        x = raw["means"][i] + (quat_wxyz_to_rotmat(raw["quats"][i]) @ (s * z).T).T
+        expected = x @ C[:3, :3].T + C[:3, 3]
+        got = moved["means"][i] + (quat_wxyz_to_rotmat(moved["quats"][i]) @ (np.exp(moved["log_scales"][i]) * z).T).T
+        np.testing.assert_allclose(got, expected, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(moved["quats"], axis=1), np.linalg.norm(raw["quats"], axis=1), rtol=1e-5)
+    for k in ("log_scales", "opacity_logits", "f_dc"):
+        np.testing.assert_array_equal(moved[k], raw[k])
+
+
+def test_merge_excludes_unmerged_submaps_and_low_opacity():
+    rng = np.random.default_rng(2)
+    a0, a1 = random_raw(30, rng), random_raw(40, rng)
+    a1["opacity_logits"][:5] = -8.0  # opacity ~3e-4
+    unmerged = random_raw(25, rng)
+    msgs = [message(0, 0, a0, [np.eye(4)]), message(1, 0, a1, [np.eye(4)]), message(2, 0, unmerged, [np.eye(4)])]
+    X = pose([90, 0, 0], [1, 2, 3])
+    res = merge_submaps(msgs, {(0, 0): np.eye(4), (1, 0): X}, min_opacity=0.005)
+    assert res.included == [(0, 0), (1, 0)] and res.excluded == [(2, 0)]
+    assert res.dropped_low_opacity == 5 and len(res.gaussians["means"]) == 30 + 35 == len(res.source)
+    np.testing.assert_allclose(res.gaussians["means"][30:], a1["means"][5:] @ X[:3, :3].T + X[:3, 3], atol=1e-5)
+    np.testing.assert_array_equal(res.source, [0] * 30 + [1] * 35)
+
+
+def scene_submaps(rng, corrections):
+    """Two overlapping submaps of one surface (a textured wall at z = 3) seen from nearby cameras."""
+    u, v = np.meshgrid(np.linspace(-1.6, 1.6, 48), np.linspace(-1.2, 1.2, 36))
+    # Depths jittered: on an exact plane facing the camera every Gaussian ties in the depth sort, and
+    # float rounding after a rigid motion would change the compositing order.
+    wall = np.stack([u.ravel(), v.ravel(), 3.0 + rng.uniform(-0.02, 0.02, u.size)], 1)
+    color = np.stack([0.5 + 0.4 * np.sin(3 * u.ravel()), 0.5 + 0.4 * np.cos(4 * v.ravel()), 0.5 + 0.3 * np.sin(2 * (u + v).ravel())], 1)
+    msgs = []
+    for s, shift in enumerate((-0.3, 0.3)):
+        keep = np.abs(wall[:, 0] - shift) < 1.3
+        n = int(keep.sum())
+        raw = {"means": wall[keep].astype(np.float32), "quats": np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+               "log_scales": np.full((n, 3), np.log(0.05), np.float32), "opacity_logits": np.full(n, 3.0, np.float32),
+               "f_dc": rgb_to_sh(torch.from_numpy(color[keep])).numpy().astype(np.float32)}
+        poses = [make_pose(np.eye(3), [shift + dx, 0.0, 0.0]) for dx in (-0.1, 0.1)]
+        msgs.append(message(0, s, raw, poses))
+    return msgs
+
+
+def test_refine_does_not_lower_psnr_against_its_targets_and_keeps_inputs():
+    rng = np.random.default_rng(3)
+    msgs = scene_submaps(rng, None)
+    poses = {(0, s): m.anchor_pose for s, m in enumerate(msgs)}
+    merged = merge_submaps(msgs, poses, 0.005)
+    cfg = RenderConfig()
+    views = refine_targets(msgs, merged.corrections, cfg, target_min_alpha=0.9)
+    assert len(views) == 4 and all(v.mask.any() for v in views)
+    # Spoil the merged colours: the refinement must bring them back toward the submaps' renders.
+    spoiled = {k: v.copy() for k, v in merged.gaussians.items()}
+    spoiled["f_dc"] += rng.normal(scale=0.5, size=spoiled["f_dc"].shape).astype(np.float32)
+    spoiled["means"] += rng.normal(scale=0.01, size=spoiled["means"].shape).astype(np.float32)
+    kept = {k: v.copy() for k, v in spoiled.items()}
+    spoiled["opacity_logits"][:3] = -7.0  # below the prune threshold
+    kept["opacity_logits"][:3] = -7.0
+    res = refine(spoiled, views, RefineParams(iterations=40, lr_means=1e-3, lr_colors=0.02, prune_opacity=0.005, eval_views=4), cfg)
+    assert res.psnr_after >= res.psnr_before + 1.0, (res.psnr_before, res.psnr_after)
+    assert res.pruned == 3 and len(res.gaussians["means"]) == len(spoiled["means"]) - 3
+    for k in spoiled:  # the input arrays are not modified in place
+        np.testing.assert_array_equal(spoiled[k], kept[k])
+    assert target_psnr(res.gaussians, views, cfg) > target_psnr(spoiled, views, cfg)
+
+
+def test_refine_targets_use_corrected_poses():
+    """The merged model rendered at a corrected keyframe pose reproduces the submap's own render."""
+    rng = np.random.default_rng(4)
+    msgs = scene_submaps(rng, None)[:1]
+    X = pose([40, 10, -5], [2.0, -1.0, 0.5])
+    merged = merge_submaps(msgs, {(0, 0): X @ msgs[0].anchor_pose}, 0.005)
+    views = refine_targets(msgs, merged.corrections, RenderConfig(), 0.5)
+    assert target_psnr(merged.gaussians, views, RenderConfig()) > 40.0
+    np.testing.assert_allclose(invert(views[0].viewmat.double().numpy()), X @ msgs[0].keyframe_poses[0], atol=1e-5)
+
+
+def test_refine_with_nothing_to_do():
+    res = refine({k: v[:0] for k, v in random_raw(1, np.random.default_rng(0)).items()}, [], RefineParams(5, 1e-3, 1e-2, 0.005), RenderConfig())
+    assert res.pruned == 0 and len(res.gaussians["means"]) == 0 and res.psnr_before is None
+
+
+@pytest.mark.parametrize("n", [0, 3])
+def test_merge_of_nothing(n):
+    rng = np.random.default_rng(5)
+    msgs = [message(0, 0, random_raw(n, rng), [np.eye(4)])]
+    res = merge_submaps(msgs, {}, 0.005)
+    assert len(res.gaussians["means"]) == 0 and res.excluded == [(0, 0)]

@@ -1,0 +1,122 @@
+"""The server node over real Zenoh on loopback: malformed messages are rejected (each with its
+reason) while a valid two-agent run still completes, merges what it can and answers the agents."""
+
+import json
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from cokoslam.agent.run import run_agent
+from cokoslam.config import load_config
+from cokoslam.datasets import load_dataset
+from cokoslam.launch import free_tcp_port
+from cokoslam.server.node import run_server
+from cokoslam.transport.messages import DoneMessage
+from cokoslam.transport import wire
+from cokoslam.transport.wire import encode
+from cokoslam.transport.zenoh_link import AgentLink, key_expr
+
+RUN = "robust"
+
+
+def _raw_client(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/timeout_ms", "10000")
+    return zenoh.open(conf)
+
+
+def _unpack(data: bytes) -> tuple[dict, bytes]:
+    _, _, n = struct.unpack_from("<4sBI", data, 0)
+    return json.loads(data[9 : 9 + n]), data[9 + n :]
+
+
+def _frame(header: dict, payload: bytes) -> bytes:
+    """Re-frame with a correct hash, as an attacker who knows the format would."""
+    header = dict(header, payload_bytes=len(payload), content_hash=wire.content_hash(header["meta"], payload))
+    h = json.dumps(header).encode()
+    return struct.pack("<4sBI", b"COKO", 1, len(h)) + h + payload
+
+
+def _malformed(valid: bytes) -> dict[str, bytes]:
+    """Hostile variants of a valid encoded submap, by what is wrong with them."""
+    header, payload = _unpack(valid)
+    tensors = dict(st_load(payload))
+
+    def with_tensors(**changes) -> bytes:
+        return _frame(header, st_save({**tensors, **changes}))
+
+    nan_means = tensors["gaussians.means"].copy()
+    nan_means[0, 0] = np.nan
+    st_len = int.from_bytes(payload[:8], "little")
+    st_header = json.loads(payload[8 : 8 + st_len])
+    st_header["gaussians.means"]["shape"] = [10**12, 3]
+    huge = json.dumps(st_header).encode()
+    return {
+        "truncated": valid[: len(valid) // 2],
+        "garbage": b"not a coko message at all",
+        "wrong_schema": _frame(dict(header, schema=999), payload),
+        "huge_count": _frame(header, len(huge).to_bytes(8, "little") + huge + payload[8 + st_len :]),
+        "nan": with_tensors(**{"gaussians.means": nan_means}),
+        "wrong_dtype": with_tensors(**{"gaussians.means": tensors["gaussians.means"].astype(np.float64)}),
+    }
+
+
+@pytest.mark.slow
+def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path):
+    cfg = load_config("synthetic", ["dataset.resize=null", "merge.refine_iterations=20", "transport.ack_timeout_s=1.0",
+                                    "keyframing.mode=every_n", "keyframing.every_n=8", "keyframing.new_submap_every=20",
+                                    "mapping.new_submap_iterations=60", "mapping.iterations=10", "tracking.iterations=10"])
+    ds = load_dataset("auto", tiny_scene)
+    produced = {}
+    for agent_id in (0, 1):
+        _, agent, writer = run_agent(cfg, ds.agents[agent_id], agent_id, tmp_path / "agents", RUN, progress=False)
+        produced[agent_id] = writer.messages
+    assert all(len(m) >= 2 for m in produced.values())
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    out = tmp_path / "server"
+    result: dict = {}
+    server = threading.Thread(target=lambda: result.update(summary=run_server(cfg, endpoint, out, expect=2, run_id=RUN, progress=False,
+                                                                                 idle_timeout_s=120)), daemon=True)
+    server.start()
+
+    valid = encode(produced[1][0])
+    bad = _malformed(valid)
+    raw = _raw_client(endpoint)
+    try:
+        for agent_id, messages in produced.items():
+            with AgentLink(endpoint, RUN, agent_id, ack_timeout_s=1.0) as link:
+                link.send_submap(messages[0])
+                assert link.wait_all_acked(60), "the server did not come up"
+                if agent_id == 0:  # the server is up and subscribed: now the hostile traffic
+                    for data in bad.values():
+                        raw.put(key_expr(RUN, 1, "submap", 0), data)
+                    raw.put("coko/robust/agent/7/submap/abc", valid)  # a key that does not parse
+                    raw.put(key_expr(RUN, 0, "submap", 0), valid)  # agent 1's submap on agent 0's key
+                for msg in messages[1:]:
+                    link.send_submap(msg)
+                link.send_done(DoneMessage(RUN, agent_id, len(messages), len(ds.agents[agent_id])))
+                assert link.wait_all_acked(60), f"agent {agent_id}: not every message was acknowledged"
+        server.join(timeout=300)
+    finally:
+        raw.close()
+    assert not server.is_alive(), "the server did not finish"
+    summary = result["summary"]
+    rejected = summary["transport"]["rejected"]
+    # One rejection per hostile message, each with its own reason (the unparsable key is dropped
+    # by the link itself, before the server sees it).
+    assert {"truncated", "bad_frame", "bad_version", "bad_payload", "non_finite", "bad_dtype", "key_mismatch"} <= set(rejected), rejected
+    assert sum(rejected.values()) == len(bad) + 1, rejected
+    assert (out / "map.ply").stat().st_size > 0 and (out / "server.json").is_file()
+    assert 0 in summary["merged_agents"]
+    stored = sorted(p.name for p in (out / "store").rglob("*.coko"))
+    assert len(stored) == sum(len(m) for m in produced.values())
