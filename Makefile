@@ -42,12 +42,10 @@ test-cpp: $(VENV)/.system-deps
 	cmake --build build/cpp > /dev/null
 	ctest --test-dir build/cpp --output-on-failure
 
-# Until the multi-agent pipeline lands (`coko demo`), the demo runs what exists end to end:
-# a synthetic 2-agent scene (reused when it exists) and its dataset summary.
-DEMO_DIR ?= out/demo_scene
+# The embedded default: a synthetic 2-agent scene (cached), a server and two agent processes over
+# Zenoh on loopback, the merge, the evaluation tables and the report in runs/demo-2a.
 demo: setup
-	$(COKO) synth $(DEMO_DIR) --agents 2 --frames 300 --size 320x240 --seed 0 --reuse
-	$(COKO) dataset info $(DEMO_DIR)
+	$(COKO) demo --agents 2 --out runs/demo-2a
 
 bench: setup
 	$(COKO) bench raster

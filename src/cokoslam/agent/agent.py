@@ -172,7 +172,7 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
         odometry = RGBDOdometry(intrinsics.K, t.odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
     tracker = Tracker(tracker_params(cfg), intrinsics, odometry, rcfg)
     c = cfg.compaction
-    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end, c.remove_below) if c.enabled else None
+    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end) if c.enabled else None
     mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction, seed=cfg.seed + 1000 * agent_id)
     k = cfg.keyframing
     alpha, beta = CALIBRATED_THRESHOLDS[k.descriptor]

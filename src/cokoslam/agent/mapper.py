@@ -57,7 +57,6 @@ class CompactionParams:
     epsilon: float
     start: float
     end: float
-    remove_below: float | None = None  # remove zeroed Gaussians only if their opacity fell below this (None: all zeroed)
 
 
 @dataclass
@@ -210,10 +209,7 @@ class Mapper:
             if in_window:
                 spa.step(model.opacities.detach())
                 if spa.converged or it == sched.end - 1:
-                    drop = spa.zero_mask()
-                    if self.compaction.remove_below is not None:
-                        drop = drop & (model.opacities.detach() < self.compaction.remove_below)
-                    keep = ~drop
+                    keep = ~spa.zero_mask()
                     removed += int((~keep).sum())
                     if removed:
                         model.remove(keep)

@@ -12,6 +12,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -80,16 +81,46 @@ class SubmapWriter:
         log.info("agent %d: submap %d, %d Gaussians, %d keyframes, %.2f MB", msg.agent_id, msg.submap_id, msg.n_gaussians, len(msg.keyframe_ids), len(data) / 1e6)
 
 
-def run_agent(cfg: CokoConfig, seq: RGBDDataset, agent_id: int, out_dir: Path, run_id: str, progress: bool = True, descriptor=None) -> tuple[AgentRunResult, Agent, SubmapWriter]:
-    """Run one agent over its whole sequence and write its folder under `out_dir`."""
+def write_status(path: Path, status: dict) -> None:
+    """A small JSON progress file other processes poll (the launcher's progress bars)."""
+    write_atomic(path, json.dumps(status).encode())
+
+
+def run_agent(
+    cfg: CokoConfig,
+    seq: RGBDDataset,
+    agent_id: int,
+    out_dir: Path,
+    run_id: str,
+    progress: bool = True,
+    descriptor=None,
+    send: Callable[[SubmapMessage], None] | None = None,
+    status_path: Path | None = None,
+) -> tuple[AgentRunResult, Agent, SubmapWriter]:
+    """Run one agent over its whole sequence and write its folder under `out_dir`.
+
+    Every finished submap is stored in agent_<id>/submaps (the agent's own copy) and, when `send`
+    is given, handed to it (the network link). `status_path` gets a progress JSON every frame.
+    """
     folder = out_dir / f"agent_{agent_id}"
     writer = SubmapWriter(folder / "submaps", cfg.transport.precision)
-    agent = build_agent(cfg, agent_id, run_id, seq.intrinsics, writer, descriptor=descriptor)
+
+    def emit(msg: SubmapMessage) -> None:
+        writer(msg)
+        if send is not None:
+            send(msg)
+
+    agent = build_agent(cfg, agent_id, run_id, seq.intrinsics, emit, descriptor=descriptor)
     t0 = time.perf_counter()
     bar = tqdm(range(len(seq)), desc=f"agent {agent_id}", unit="frame", disable=not progress, dynamic_ncols=True)
+    keyframes = 0
     for i in bar:
         rec = agent.process(seq[i])
-        bar.set_postfix(submap=rec.submap_id, kf=sum(r.decision != "skip" for r in agent.records), G=len(agent.submap.model))
+        keyframes += rec.decision != "skip"
+        bar.set_postfix(submap=rec.submap_id, kf=keyframes, G=len(agent.submap.model))
+        if status_path is not None:
+            write_status(status_path, {"agent": agent_id, "frame": i + 1, "frames": len(seq), "keyframes": keyframes,
+                                       "submap": rec.submap_id, "gaussians": len(agent.submap.model), "seconds": round(time.perf_counter() - t0, 2)})
     agent.finish()
     seconds = time.perf_counter() - t0
 

@@ -66,33 +66,51 @@ def _parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _load(config: str, dataset: Optional[Path], set_: Optional[list[str]]):
+    from cokoslam.config import load_config
+
+    overrides = list(set_ or [])
+    if dataset is not None:
+        overrides.append(f"dataset.path={dataset}")
+    return load_config(config, overrides)
+
+
+def _quiet_logs(quiet: bool) -> None:
+    if quiet:  # a launched child: its log file gets INFO lines, no progress bars
+        logging.getLogger().setLevel(logging.DEBUG if _state["debug"] else logging.INFO)
+
+
 @app.command()
 def run(
     config: Annotated[str, typer.Argument(help="Shipped config name (e.g. synthetic) or YAML path.")],
     dataset: Annotated[Optional[Path], typer.Option(help="Dataset folder (overrides dataset.path).")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/<config>-<time>).")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
+    agents_only: Annotated[bool, typer.Option("--agents-only", help="No server: run the agents one after another in this process and evaluate each alone.")] = False,
 ) -> None:
-    """Run the agents of a dataset and evaluate them against ground truth.
+    """A whole multi-agent run on this machine: a server and one process per agent over Zenoh on
+    loopback, then the evaluation (metrics.json, report.md, plots/).
 
-    Until the server lands, agents run one after another in this process and write their encoded
-    submaps, trajectories, keyframes and timings into the run folder.
-
-    Example: coko run synthetic --dataset out/demo_scene --set agents=[0]
+    Example: coko run synthetic --dataset out/demo_scene --set agents=[0,1]
     """
     import time
 
+    cfg = _load(config, dataset, set_)
+    out = out or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if agents_only:
+        _run_agents_only(cfg, out)
+        return
+    from cokoslam.launch import run_and_evaluate
+
+    run_and_evaluate(cfg, out)
+
+
+def _run_agents_only(cfg, out: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
     from cokoslam.agent.run import run_agents_locally
-    from cokoslam.config import load_config
 
-    overrides = list(set_ or [])
-    if dataset is not None:
-        overrides.append(f"dataset.path={dataset}")
-    cfg = load_config(config, overrides)
-    out = out or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     rows = run_agents_locally(cfg, out)
     table = Table(title=f"{cfg.name}: {out}")
     for col in ("agent", "frames", "keyframes", "submaps", "Gaussians", "MB sent", "ATE [cm]", "PSNR [dB]", "SSIM", "depth L1 [cm]", "fps"):
@@ -104,6 +122,91 @@ def run(
                       f"{r['bytes_sent'] / 1e6:.2f}", fmt(r["ate_rmse_cm"], ".2f"), fmt(m["psnr"], ".2f"), fmt(m["ssim"], ".3f"),
                       fmt(m["depth_l1_cm"], ".2f"), f"{r['fps']:.2f}")
     Console(width=160).print(table)
+
+
+@app.command()
+def demo(
+    agents: Annotated[int, typer.Option(min=1, max=3, help="Number of agents (the synthetic path planner makes up to 3).")] = 2,
+    out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/demo-<agents>a).")] = None,
+    frames: Annotated[int, typer.Option(min=20, help="Frames per agent in the synthetic scene.")] = 300,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
+) -> None:
+    """The embedded default: make (or reuse) a synthetic multi-agent scene, run a server and one
+    process per agent over Zenoh on loopback, merge, evaluate, print the tables, write the report.
+
+    Example: coko demo --agents 3 --out runs/demo3
+    """
+    from cokoslam.launch import run_demo
+
+    run_demo(agents=agents, frames=frames, out=out or Path("runs") / f"demo-{agents}a", overrides=list(set_ or []))
+
+
+@app.command()
+def server(
+    listen: Annotated[str, typer.Option(help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447.")] = "tcp/127.0.0.1:7447",
+    out: Annotated[Path, typer.Option(help="Run folder: submap store, map, trajectories, server.json.")] = Path("runs/server"),
+    config: Annotated[str, typer.Option(help="Shipped config name or YAML path (server, registration, pose_graph, merge sections).")] = "synthetic",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from the submaps already in OUT/store (after a crash).")] = False,
+    expect: Annotated[Optional[int], typer.Option(min=1, help="Merge only once this many agents are done (default: every agent seen).")] = None,
+    run_id: Annotated[Optional[str], typer.Option(help="Accept only this run id (default: any).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars (for log files).")] = False,
+) -> None:
+    """The server alone: store and register submaps as they arrive, merge when every agent is done.
+
+    Example: coko server --listen tcp/0.0.0.0:7447 --out runs/field --expect 2
+    """
+    from cokoslam.server.node import run_server
+
+    _quiet_logs(quiet)
+    cfg = _load(config, None, set_)
+    summary = run_server(cfg, listen, out, resume=resume, expect=expect, run_id=run_id, progress=not quiet)
+    typer.echo(f"merged agents {summary['merged_agents']}, unmerged {summary['unmerged_agents']}, "
+               f"loops {summary['loops_accepted']}/{summary['loops_proposed']}; map: {out / 'map.ply'}")
+
+
+@app.command()
+def agent(
+    connect: Annotated[str, typer.Option(help="The server's Zenoh endpoint, e.g. tcp/192.168.1.10:7447.")],
+    config: Annotated[str, typer.Option(help="Shipped config name or YAML path.")],
+    agent_id: Annotated[int, typer.Option("--agent", min=0, help="Which agent of the dataset this is.")],
+    dataset: Annotated[Optional[Path], typer.Option(help="Dataset folder (overrides dataset.path).")] = None,
+    out: Annotated[Path, typer.Option(help="Folder for this agent's own outputs (agent_<id>/ inside).")] = Path("runs/agent"),
+    run_id: Annotated[str, typer.Option(help="Run id shared with the server.")] = "coko",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar (for log files).")] = False,
+) -> None:
+    """One agent alone (on a robot): track, map, and stream compact submaps to the server.
+
+    Example: coko agent --connect tcp/192.168.1.10:7447 --config synthetic --dataset scene --agent 1
+    """
+    from cokoslam.agent.node import run_agent_node
+    from cokoslam.agent.run import load_configured_dataset
+
+    _quiet_logs(quiet)
+    cfg = _load(config, dataset, set_)
+    ds = load_configured_dataset(cfg)
+    if agent_id not in ds.agents:
+        raise ValueError(f"agent {agent_id} is not in {cfg.dataset.path} (it has {sorted(ds.agents)})")
+    result = run_agent_node(cfg, ds.agents[agent_id], agent_id, connect, out, run_id, progress=not quiet)
+    typer.echo(f"agent {agent_id}: {result.frames} frames, {result.keyframes} keyframes, {result.submaps} submaps, "
+               f"{result.bytes_sent / 1e6:.2f} MB of submaps, {result.seconds:.0f} s")
+
+
+@app.command("eval")
+def eval_(
+    run_dir: Annotated[Path, typer.Argument(help="A finished run folder.")],
+    dataset: Annotated[Optional[Path], typer.Option(help="Dataset folder (default: the run's config).")] = None,
+) -> None:
+    """Compute metrics for a finished run against ground truth; writes metrics.json, report.md, plots/.
+
+    Example: coko eval runs/demo-2a
+    """
+    from cokoslam.evaluation.report import format_table
+    from cokoslam.evaluation.run_eval import evaluate_run
+
+    metrics = evaluate_run(run_dir, dataset)
+    typer.echo(format_table(metrics))
 
 
 @app.command()

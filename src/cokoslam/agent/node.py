@@ -1,0 +1,61 @@
+"""One agent as a network node (`coko agent`): map a sequence and stream submaps to the server.
+
+The agent connects to the server's Zenoh endpoint, sends every finished submap as soon as it is
+finalised (the link keeps it in an outbox and resends until the server acknowledges it), says
+`done` at the end, waits until everything is acknowledged and then for the server's pose
+corrections (the merged-frame anchor poses of its submaps), which it writes to its folder.
+
+Agent folder (besides what `run_agent` writes): bytes.json (what went on the wire, per message
+kind, and the link model's transmission time), corrections.json (the server's answer, if any).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from cokoslam.agent.run import AgentRunResult, run_agent, write_atomic
+from cokoslam.config.schema import CokoConfig
+from cokoslam.datasets.base import RGBDDataset
+from cokoslam.errors import TransportError
+from cokoslam.transport.messages import DoneMessage
+
+log = logging.getLogger(__name__)
+
+
+def build_link(cfg: CokoConfig, endpoint: str, run_id: str, agent_id: int):
+    """The agent's network link from the transport config (the only place that reads it)."""
+    from cokoslam.transport.link_model import LinkModel
+    from cokoslam.transport.zenoh_link import AgentLink
+
+    t = cfg.transport
+    model = None
+    if t.link_rate_mbit is not None or t.link_loss > 0:
+        model = LinkModel(t.link_rate_mbit, t.link_loss, seed=cfg.seed + agent_id)
+    return AgentLink(endpoint, run_id, agent_id, precision=t.precision, ack_timeout_s=t.ack_timeout_s,
+                     heartbeat_s=t.heartbeat_s, link=model, connect_timeout_s=t.connect_timeout_s)
+
+
+def run_agent_node(cfg: CokoConfig, seq: RGBDDataset, agent_id: int, endpoint: str, out_dir: Path, run_id: str,
+                   progress: bool = True) -> AgentRunResult:
+    folder = out_dir / f"agent_{agent_id}"
+    folder.mkdir(parents=True, exist_ok=True)
+    with build_link(cfg, endpoint, run_id, agent_id) as link:
+        result, agent, _ = run_agent(cfg, seq, agent_id, out_dir, run_id, progress=progress, send=link.send_submap,
+                                     status_path=folder / "status.json")
+        link.send_done(DoneMessage(run_id=run_id, agent_id=agent_id, n_submaps=agent.n_submaps, frames=len(seq)))
+        acked = link.wait_all_acked(cfg.transport.done_timeout_s)
+        write_atomic(folder / "bytes.json", json.dumps(link.bytes_report(), indent=1).encode())
+        if not acked:
+            raise TransportError(f"agent {agent_id}: the server at {endpoint} did not acknowledge every submap within {cfg.transport.done_timeout_s:.0f} s")
+        log.info("agent %d: all %d submaps acknowledged; waiting for pose corrections", agent_id, agent.n_submaps)
+        corrections = link.wait_poses(cfg.transport.poses_timeout_s)
+    if corrections is None:
+        log.warning("agent %d: no pose corrections from the server within %.0f s", agent_id, cfg.transport.poses_timeout_s)
+    else:
+        doc = {"merged": bool(corrections.merged), "submap_ids": corrections.submap_ids.tolist(),
+               "anchor_poses_merged": corrections.poses.tolist()}
+        write_atomic(folder / "corrections.json", json.dumps(doc, indent=1).encode())
+        log.info("agent %d: pose corrections received (merged: %s)", agent_id, corrections.merged)
+    return result

@@ -1,0 +1,174 @@
+"""A whole multi-agent run on one machine: one server process and one process per agent, talking
+over Zenoh on loopback exactly as they would across machines (`coko run`, `coko demo`).
+
+The launcher writes the resolved config into the run folder, picks a free loopback port, starts
+`coko server` and the `coko agent`s as subprocesses (each with its own log under RUN/logs/),
+shows one progress bar per agent from the status files they write, and fails fast with the log's
+tail when any process fails. The cores are shared out: each process gets
+max(1, cores // agents) OpenMP/torch threads.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from cokoslam.config.schema import CokoConfig
+from cokoslam.errors import CokoError
+
+
+class LaunchError(CokoError):
+    """A server or agent process failed."""
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    try:
+        text = path.read_text(errors="replace").replace("\r", "\n")
+    except OSError:
+        return "(no log)"
+    kept = [line for line in text.splitlines() if line.strip() and "frame/s" not in line and "s/frame" not in line]
+    return "\n".join(kept[-lines:])
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+
+
+def _spawn(name: str, args: list[str], log: Path, threads: int) -> Proc:
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), OMP_WAIT_POLICY="PASSIVE", PYTHONUNBUFFERED="1")
+    handle = open(log, "wb")
+    popen = subprocess.Popen([sys.executable, "-m", "cokoslam", *args], stdout=handle, stderr=subprocess.STDOUT, env=env)
+    handle.close()
+    return Proc(name, popen, log)
+
+
+def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: bool = True, timeout_s: float | None = None) -> dict:
+    """Run server + agents as processes; returns server.json. Raises LaunchError on any failure."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from cokoslam.config.loader import dump_config
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "logs").mkdir(exist_ok=True)
+    config_path = run_dir / "config.yaml"
+    dump_config(cfg, config_path)
+    run_id = run_dir.resolve().name
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    threads = max(1, (os.cpu_count() or 1) // max(1, len(agent_ids)))
+    t0 = time.monotonic()
+
+    server = _spawn("server", ["server", "--listen", endpoint, "--out", str(run_dir), "--config", str(config_path),
+                               "--expect", str(len(agent_ids)), "--run-id", run_id, "--quiet"], run_dir / "logs" / "server.log", threads)
+    time.sleep(0.5)  # the agents retry their connection anyway; this only avoids a noisy first attempt
+    agents = [_spawn(f"agent {i}", ["agent", "--connect", endpoint, "--config", str(config_path), "--agent", str(i),
+                                    "--out", str(run_dir), "--run-id", run_id, "--quiet"], run_dir / "logs" / f"agent_{i}.log", threads)
+              for i in agent_ids]
+    procs = [server, *agents]
+    try:
+        with Progress(TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                      TimeElapsedColumn(), disable=not progress, refresh_per_second=2) as bar:
+            tasks = {i: bar.add_task(f"agent {i}", total=None, info="starting") for i in agent_ids}
+            server_task = bar.add_task("server", total=None, info="starting")
+            while server.popen.poll() is None:
+                for proc in agents:
+                    code = proc.popen.poll()
+                    if code not in (None, 0):
+                        raise LaunchError(f"{proc.name} failed (exit {code}); log {proc.log}:\n{_tail(proc.log)}")
+                for i in agent_ids:
+                    st = _read_json(run_dir / f"agent_{i}" / "status.json")
+                    if st:
+                        bar.update(tasks[i], completed=st["frame"], total=st["frames"],
+                                   info=f"submap {st['submap']}, {st['keyframes']} KF, {st['gaussians']} G")
+                sst = _read_json(run_dir / "server_status.json")
+                if sst:
+                    received = sum(sst["submaps"].values())
+                    bar.update(server_task, info=f"{sst['stage']}: {received} submaps, loops {sst['loops_accepted']}/{sst['loops_proposed']}")
+                if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+                    raise LaunchError(f"run exceeded {timeout_s:.0f} s; logs in {run_dir / 'logs'}")
+                time.sleep(0.5)
+            if server.popen.returncode != 0:
+                raise LaunchError(f"server failed (exit {server.popen.returncode}); log {server.log}:\n{_tail(server.log)}")
+            for proc in agents:  # they exit once they have their pose corrections
+                try:
+                    code = proc.popen.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    raise LaunchError(f"{proc.name} did not exit after the server finished; log {proc.log}") from None
+                if code != 0:
+                    raise LaunchError(f"{proc.name} failed (exit {code}); log {proc.log}:\n{_tail(proc.log)}")
+    finally:
+        for proc in procs:
+            if proc.popen.poll() is None:
+                proc.popen.terminate()
+                try:
+                    proc.popen.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.popen.kill()
+    summary = _read_json(run_dir / "server.json")
+    if summary is None:
+        raise LaunchError(f"the server finished without writing {run_dir / 'server.json'}; log {server.log}")
+    summary.setdefault("timing_s", {})["wall"] = round(time.monotonic() - t0, 2)
+    (run_dir / "server.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def run_and_evaluate(cfg: CokoConfig, run_dir: Path, progress: bool = True, timeout_s: float | None = None) -> dict:
+    """launch_run over the configured dataset's agents, then the offline evaluation; prints the tables."""
+    from cokoslam.agent.run import load_configured_dataset
+    from cokoslam.evaluation.report import format_table
+    from cokoslam.evaluation.run_eval import evaluate_run
+
+    ds = load_configured_dataset(cfg)  # lazy: checks the layout now, before any process starts
+    ids = cfg.agents if cfg.agents is not None else sorted(ds.agents)
+    missing = [i for i in ids if i not in ds.agents]
+    if missing:
+        raise ValueError(f"agents {missing} not in {cfg.dataset.path} (it has {sorted(ds.agents)})")
+    t0 = time.monotonic()
+    launch_run(cfg, run_dir, ids, progress=progress, timeout_s=timeout_s)
+    metrics = evaluate_run(run_dir, progress=progress)
+    print(format_table(metrics))
+    print(f"run folder: {run_dir} (report.md, metrics.json, map.ply, plots/) in {time.monotonic() - t0:.0f} s")
+    return metrics
+
+
+def demo_scene(agents: int, frames: int, progress: bool = True) -> Path:
+    """The demo's synthetic scene, made once and reused from the cache (COKO_CACHE_DIR, ~/.cache/coko-slam)."""
+    from cokoslam.features.weights import cache_dir
+    from cokoslam.synth import generate_dataset, matches_manifest
+
+    root = cache_dir() / "scenes" / f"demo-{agents}a-{frames}f-320x240-s0"
+    settings = dict(agents=agents, frames=frames, width=320, height=240, seed=0)
+    if not matches_manifest(root, depth_noise=False, **settings):
+        generate_dataset(root, progress=progress, **settings)
+    return root
+
+
+def run_demo(agents: int = 2, frames: int = 300, out: Path = Path("runs/demo-2a"), overrides: list[str] | None = None,
+             progress: bool = True) -> dict:
+    from cokoslam.config import load_config
+
+    scene = demo_scene(agents, frames, progress)
+    # Every 2nd frame (3.8 cm, ~1.2 deg apart): the same paths, overlap and loops in half the time.
+    cfg = load_config("synthetic", [f"dataset.path={scene}", "dataset.stride=2", *(overrides or [])])
+    return run_and_evaluate(cfg, out, progress=progress)

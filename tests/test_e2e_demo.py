@@ -1,0 +1,35 @@
+"""End to end, as `coko demo` runs it: a server process and one process per agent over real Zenoh
+on loopback, on a small synthetic scene, then the offline evaluation; metrics.json is checked
+against ground truth (both agents merged, relative-pose error and PSNR bounds)."""
+
+import json
+
+import pytest
+
+from cokoslam.config import load_config
+from cokoslam.launch import run_and_evaluate
+from cokoslam.synth import generate_dataset
+
+
+@pytest.mark.slow
+def test_two_agents_merge_over_zenoh(tmp_path):
+    scene = tmp_path / "scene"
+    # The demo scene's paths at 160x120, every 3rd frame: the agents start ~5 m apart at ~168
+    # degrees and overlap in a corridor, so merging needs loops found and registered from scratch.
+    generate_dataset(scene, agents=2, frames=300, width=160, height=120, seed=0, progress=False)
+    cfg = load_config("synthetic", [f"dataset.path={scene}", "dataset.stride=3", "merge.refine_iterations=100"])
+    run = tmp_path / "run"
+    metrics = run_and_evaluate(cfg, run, progress=False, timeout_s=900)
+
+    assert json.loads((run / "metrics.json").read_text()) == metrics
+    assert metrics["merge"]["merged_agents"] == [0, 1], metrics["merge"]
+    assert metrics["merge"]["loops_accepted"] >= 1
+    rpe = metrics["merge"]["relative_pose_error"]["1"]
+    assert rpe["trans_cm"] < 10.0 and rpe["rot_deg"] < 3.0, rpe
+    assert metrics["render"]["train"]["psnr"] > 22.0, metrics["render"]
+    for agent in ("0", "1"):
+        a = metrics["agents"][agent]
+        assert a["bytes_sent"] > 0 and a["keyframes"] > 0 and a["ate_rmse_cm"] < 3.0, a
+    for name in ("map.ply", "map_coarse.ply", "report.md", "trajectories/agent_0.tum", "trajectories/agent_1.tum"):
+        assert (run / name).stat().st_size > 0, name
+    assert list((run / "plots").glob("*.png"))
