@@ -62,7 +62,11 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
     from cokoslam.transport.wire import WireError
     from cokoslam.transport.zenoh_link import ServerLink
 
+    from cokoslam.config.loader import dump_config
+
     out_dir.mkdir(parents=True, exist_ok=True)
+    if not (out_dir / "config.yaml").exists():  # `coko eval` reads the run's config from here
+        dump_config(cfg, out_dir / "config.yaml")
     store = SubmapStore(out_dir / "store")
     pipeline = ServerPipeline.from_config(cfg, out_dir, progress=progress)
     state = ServerState()
