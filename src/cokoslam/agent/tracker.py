@@ -67,18 +67,11 @@ class Tracker:
         self._recent_losses: deque[float] = deque(maxlen=20)
 
     def initial_pose(self, poses: list[np.ndarray], prev_frame, frame) -> tuple[np.ndarray, str]:
-        """Odometry from the previous frame, started from the last relative motion (then from
-        identity); constant velocity when both fail (or odometry is off).
-
-        Starting from the last motion matters where geometry is ambiguous along the direction of
-        travel (a corridor wall): from identity, Open3D converged 20-50 cm off there (measured on
-        the 3-agent demo scene), from the last motion within millimetres."""
+        """Odometry from the previous frame; constant velocity when it fails (or is off)."""
         if self.odometry is not None:
-            guesses = [invert(poses[-2]) @ poses[-1]] if len(poses) >= 2 else []
-            for guess in [*guesses, None]:
-                res = self.odometry.estimate(prev_frame.rgb, prev_frame.depth, frame.rgb, frame.depth, init=guess)
-                if res.ok:
-                    return poses[-1] @ res.T_prev_cur, "odometry"
+            res = self.odometry.estimate(prev_frame.rgb, prev_frame.depth, frame.rgb, frame.depth)
+            if res.ok:
+                return poses[-1] @ res.T_prev_cur, "odometry"
             log.debug("frame %d: odometry failed (%s); constant velocity", frame.index, res.reason)
         if len(poses) >= 2:
             return constant_velocity(poses[-2], poses[-1]), "constant_velocity"
