@@ -32,6 +32,7 @@ from cokoslam.evaluation.run_eval import (
 )
 from cokoslam.evaluation.run_eval import _timing
 from cokoslam.gaussians.model import rgb_to_sh
+from cokoslam.gaussians.ply import write_ply
 from cokoslam.geometry.se3 import make_pose
 from cokoslam.synth import generate_dataset
 from cokoslam.transport.messages import SubmapMessage
@@ -72,15 +73,7 @@ def backproject(ds: MultiAgentDataset, agent: int, frames: list[int], T_target_a
 
 
 def write_inria_ply(path: Path, raw: dict[str, np.ndarray]) -> None:
-    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
-             "rot_0", "rot_1", "rot_2", "rot_3"]
-    n = len(raw["means"])
-    cols = np.concatenate([raw["means"], np.zeros((n, 3), np.float32), raw["f_dc"], raw["opacity_logits"][:, None],
-                           raw["log_scales"], raw["quats"]], 1)
-    data = np.empty(n, dtype=[(k, "f4") for k in names])
-    for i, k in enumerate(names):
-        data[k] = cols[:, i]
-    PlyData([PlyElement.describe(data, "vertex")]).write(str(path))
+    write_ply(path, raw["means"], raw["quats"], raw["log_scales"], raw["opacity_logits"], raw["f_dc"])
 
 
 def build_run(
@@ -303,7 +296,7 @@ def test_ply_reader_checks_the_layout(tmp_path):
     assert all(np.array_equal(back[k], raw[k]) for k in raw)
     data = np.zeros(2, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
     PlyData([PlyElement.describe(data, "vertex")]).write(str(tmp_path / "bad.ply"))
-    with pytest.raises(RunFolderError, match="bad.ply: not an Inria 3DGS PLY"):
+    with pytest.raises(RunFolderError, match=r"bad.ply: not a readable Gaussian PLY .*missing properties"):
         read_gaussian_ply(tmp_path / "bad.ply")
 
 

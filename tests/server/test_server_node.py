@@ -98,10 +98,12 @@ def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path
                 link.send_submap(messages[0])
                 assert link.wait_all_acked(60), "the server did not come up"
                 if agent_id == 0:  # the server is up and subscribed: now the hostile traffic
+                    # Blocking puts: Zenoh's default drops under congestion, and every one must arrive.
+                    put = lambda key, data: raw.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
                     for data in bad.values():
-                        raw.put(key_expr(RUN, 1, "submap", 0), data)
-                    raw.put("coko/robust/agent/7/submap/abc", valid)  # a key that does not parse
-                    raw.put(key_expr(RUN, 0, "submap", 0), valid)  # agent 1's submap on agent 0's key
+                        put(key_expr(RUN, 1, "submap", 0), data)
+                    put("coko/robust/agent/7/submap/abc", valid)  # a key that does not parse
+                    put(key_expr(RUN, 0, "submap", 0), valid)  # agent 1's submap on agent 0's key
                 for msg in messages[1:]:
                     link.send_submap(msg)
                 link.send_done(DoneMessage(RUN, agent_id, len(messages), len(ds.agents[agent_id])))

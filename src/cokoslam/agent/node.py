@@ -15,10 +15,11 @@ import json
 import logging
 from pathlib import Path
 
-from cokoslam.agent.run import AgentRunResult, run_agent, write_atomic
+from cokoslam.agent.run import AgentRunResult, run_agent
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
 from cokoslam.errors import TransportError
+from cokoslam.fileio import write_atomic
 from cokoslam.transport.messages import DoneMessage
 
 log = logging.getLogger(__name__)

@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ from tqdm import tqdm
 from cokoslam.agent.agent import Agent, build_agent
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
+from cokoslam.fileio import write_atomic
 from cokoslam.geometry.se3 import rotmat_to_quat_wxyz
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.transport.wire import encode, split_sizes
@@ -36,15 +36,6 @@ def write_tum(path: Path, timestamps: list[float], poses: list[np.ndarray]) -> N
         tx, ty, tz = T[:3, 3]
         lines.append(f"{ts:.6f} {tx:.9f} {ty:.9f} {tz:.9f} {x:.9f} {y:.9f} {z:.9f} {w:.9f}")
     path.write_text("\n".join(lines) + "\n")
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -83,7 +74,7 @@ class SubmapWriter:
 
 def write_status(path: Path, status: dict) -> None:
     """A small JSON progress file other processes poll (the launcher's progress bars)."""
-    write_atomic(path, json.dumps(status).encode())
+    write_atomic(path, json.dumps(status).encode(), durable=False)
 
 
 def run_agent(

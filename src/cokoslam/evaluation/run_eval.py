@@ -56,11 +56,6 @@ log = logging.getLogger(__name__)
 METRICS_SCHEMA = 1
 DEFAULT_MAX_VIEWS = 60  # rendered views per evaluation set (merged map; agents' submaps)
 RENDER_SAMPLES = 4  # merged-map views kept for plots/render_vs_gt.png
-PLY_FIELDS = (
-    ["x", "y", "z"], ["rot_0", "rot_1", "rot_2", "rot_3"], ["scale_0", "scale_1", "scale_2"], ["opacity"],
-    ["f_dc_0", "f_dc_1", "f_dc_2"],
-)  # Inria layout, in the order of GaussianModel's raw parameters
-_RAW_NAMES = ("means", "quats", "log_scales", "opacity_logits", "f_dc")
 _AGENT_DIR = re.compile(r"^agent_(\d+)$")
 
 
@@ -88,24 +83,14 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_gaussian_ply(path: Path) -> dict[str, np.ndarray]:
-    """Raw Gaussian parameters (GaussianModel.raw names, float32) of an Inria-layout 3DGS PLY.
-
-    Private on purpose: only what evaluation needs (SH degree 0; f_rest_* are ignored)."""
-    from plyfile import PlyData
+    """Raw Gaussian parameters of an Inria-layout 3DGS PLY (gaussians.ply.read_ply), with a
+    one-line RunFolderError naming the file when it is unreadable or holds non-finite values."""
+    from cokoslam.gaussians.ply import read_ply
 
     try:
-        ply = PlyData.read(str(path))
-        vertex = ply["vertex"]
+        raw = read_ply(path)
     except (OSError, KeyError, ValueError) as exc:
         raise RunFolderError(f"{path}: not a readable Gaussian PLY ({exc})") from exc
-    names = set(vertex.data.dtype.names or ())
-    missing = [f for group in PLY_FIELDS for f in group if f not in names]
-    if missing:
-        raise RunFolderError(f"{path}: not an Inria 3DGS PLY, missing properties {missing}")
-    raw = {}
-    for name, group in zip(_RAW_NAMES, PLY_FIELDS):
-        cols = np.stack([np.asarray(vertex[f], dtype=np.float32) for f in group], axis=1)
-        raw[name] = cols[:, 0] if name == "opacity_logits" else cols
     for name, array in raw.items():
         if not np.isfinite(array).all():
             raise RunFolderError(f"{path}: non-finite values in {name}")

@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cokoslam.agent.run import write_atomic
+from cokoslam.fileio import write_atomic
 from cokoslam.config.schema import CokoConfig
 from cokoslam.transport.messages import AckMessage, DoneMessage, HeartbeatMessage, SubmapMessage
 
@@ -108,7 +108,7 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         while not (state.complete(expect) and work.unfinished_tasks == 0):
             if failure:
                 raise failure[0]
-            write_atomic(status_path, json.dumps(state.as_dict()).encode())
+            write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
             item = link.next_message(timeout_s=0.5)
             if item is None:
                 if idle_timeout_s is not None and time.monotonic() - last_activity > idle_timeout_s:
@@ -143,13 +143,13 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         if failure:
             raise failure[0]
         state.stage = "merging"
-        write_atomic(status_path, json.dumps(state.as_dict()).encode())
+        write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
         summary = pipeline.finish()
         for agent_id in sorted(state.done):
             link.send_poses(pipeline.pose_corrections(agent_id))
         summary["transport"] = {"rejected": state.rejected, "duplicates": state.duplicates, "sent": link.bytes_report()}
         write_atomic(out_dir / "server.json", json.dumps(summary, indent=1).encode())
         state.stage = "finished"
-        write_atomic(status_path, json.dumps(state.as_dict()).encode())
+        write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
         time.sleep(1.0)  # let Zenoh flush the pose corrections before the session closes
     return summary

@@ -23,6 +23,7 @@ import threading
 import time
 from pathlib import Path
 
+from cokoslam.fileio import write_atomic
 from cokoslam.transport.messages import AckMessage, DoneMessage, Message, SubmapMessage
 from cokoslam.transport.wire import WireError, WireLimits, decode, encode, parse_header
 from cokoslam.transport.zenoh_link import DONE_SUBMAP_ID, check_key
@@ -32,31 +33,6 @@ log = logging.getLogger(__name__)
 ARRIVALS = "arrivals.jsonl"
 _SUBMAP_RE = re.compile(r"^submap_(0|[1-9][0-9]*)\.coko$")
 _AGENT_RE = re.compile(r"^agent_(0|[1-9][0-9]*)$")
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename in `folder` durable (POSIX); a no-op where directories cannot be opened."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so that a reader (or a crash) sees the old file or the whole new one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 class SubmapStore:
