@@ -75,11 +75,6 @@ def _load(config: str, dataset: Optional[Path], set_: Optional[list[str]]):
     return load_config(config, overrides)
 
 
-def _quiet_logs(quiet: bool) -> None:
-    if quiet:  # a launched child: its log file gets INFO lines, no progress bars
-        logging.getLogger().setLevel(logging.DEBUG if _state["debug"] else logging.INFO)
-
-
 @app.command()
 def run(
     config: Annotated[str, typer.Argument(help="Shipped config name (e.g. synthetic) or YAML path.")],
@@ -158,7 +153,6 @@ def server(
     """
     from cokoslam.server.node import run_server
 
-    _quiet_logs(quiet)
     cfg = _load(config, None, set_)
     summary = run_server(cfg, listen, out, resume=resume, expect=expect, run_id=run_id, progress=not quiet)
     typer.echo(f"merged agents {summary['merged_agents']}, unmerged {summary['unmerged_agents']}, "
@@ -183,7 +177,6 @@ def agent(
     from cokoslam.agent.node import run_agent_node
     from cokoslam.agent.run import load_configured_dataset
 
-    _quiet_logs(quiet)
     cfg = _load(config, dataset, set_)
     ds = load_configured_dataset(cfg)
     if agent_id not in ds.agents:
