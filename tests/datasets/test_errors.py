@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -288,3 +289,137 @@ def test_bad_option_values_are_value_errors(make_folder):
         load_dataset("folder", w.root, stride=0)
     with pytest.raises(ValueError):
         load_dataset("folder", w.root, depth_scale=-5.0)
+
+
+# --- every loader, the same bad inputs ------------------------------------------------------------
+# One small dataset per loader, with where its frames and poses are, so that each kind of damage
+# is checked against all five loaders (the tests above each picked one or two).
+
+REPLICA_CAMERA = {"fx": 30.0, "fy": 30.0, "cx": 15.5, "cy": 11.5}  # manifest intrinsics for 32x24 frames
+
+
+@dataclass
+class Built:
+    kind: str
+    root: Path
+    rgb: list[Path]  # per frame of agent 0
+    depth: list[Path]
+    pose_file: Path
+    kwargs: dict
+
+
+@pytest.fixture
+def build(make_replica, make_tum, make_icl, make_folder, make_pose_txt, make_poses):
+    def make(kind: str, manifest: dict | None = None) -> Built:
+        if kind == "replica_multiagent":
+            scene, _ = make_replica(agents=2, frames=3, size=(32, 24), manifest={**REPLICA_CAMERA, **(manifest or {})})
+            results = scene / "agent_0" / "results"
+            return Built(kind, scene, [results / f"frame{i:06d}.png" for i in range(3)],
+                         [results / f"depth{i:06d}.png" for i in range(3)], scene / "agent_0" / "traj.txt", {})
+        if kind == "tum":
+            w, stamps = make_tum(frames=3)
+            depth_stamps = stamps + 0.004
+            return Built(kind, w.root, [w.root / "rgb" / f"{t:.6f}.png" for t in stamps],
+                         [w.root / "depth" / f"{t:.6f}.png" for t in depth_stamps], w.root / "groundtruth.txt", {})
+        if kind == "icl":
+            w = make_icl(frames=3)
+            return Built(kind, w.root, [w.root / "color" / f"{i:05d}.png" for i in range(3)],
+                         [w.root / "depth" / f"{i:05d}.png" for i in range(3)], w.root / "trajectory.log", {})
+        if kind == "folder":
+            w = make_folder(frames=3)
+            (w.root / "poses.txt").write_text("".join(" ".join(f"{v:.17g}" for v in T.reshape(-1)) + "\n" for T in make_poses(3)))
+            return Built(kind, w.root, [w.root / "rgb" / f"{i:05d}.png" for i in range(3)],
+                         [w.root / "depth" / f"{i:05d}.png" for i in range(3)], w.root / "poses.txt", {})
+        assert kind == "pose_txt"
+        w = make_pose_txt(frames=3)
+        return Built(kind, w.root, [w.root / "color" / f"{i + 1}.png" for i in range(3)],
+                     [w.root / "depth" / f"{i + 1}.pgm" for i in range(3)], w.root / "pose.txt", dict(FOLDER_INTRINSICS))
+
+    return make
+
+
+LOADERS = ["replica_multiagent", "tum", "icl", "folder", "pose_txt"]
+
+
+@pytest.mark.parametrize("kind", LOADERS)
+def test_every_loader_frame_deleted_after_loading(build, kind):
+    b = build(kind)
+    agent = load_dataset(kind, b.root, **b.kwargs).agents[0]
+    b.rgb[2].unlink()
+    agent[1]
+    expect_error(b.rgb[2], "rgb image not found", agent.__getitem__, 2)
+
+
+MISSING_DEPTH = {  # kind -> (what the message names, the problem): the missing depth image of frame 1
+    "replica_multiagent": (lambda b: b.depth[1].parent, r"3 rgb but 2 depth images \(no depth000001.png for frame000001.png\)"),
+    "tum": (lambda b: b.depth[1], "image listed in depth.txt not found"),
+    "icl": (lambda b: b.depth[1].parent, "2 depth images but .* has 3 rgb images"),
+    "folder": (lambda b: b.depth[1].parent, "2 depth images but .* has 3 rgb images"),
+    "pose_txt": (lambda b: b.depth[1].parent, "2 depth images but .* has 3 rgb images"),
+}
+
+
+@pytest.mark.parametrize("kind", LOADERS)
+def test_every_loader_missing_depth_image(build, kind):
+    b = build(kind)
+    b.depth[1].unlink()
+    names, problem = MISSING_DEPTH[kind]
+    expect_error(names(b), problem, load_dataset, kind, b.root, **b.kwargs)
+
+
+@pytest.mark.parametrize("kind", LOADERS)
+def test_every_loader_truncated_depth_image(build, kind):
+    b = build(kind)
+    agent = load_dataset(kind, b.root, **b.kwargs).agents[0]
+    _truncate(b.depth[2])
+    expect_error(b.depth[2], "unreadable depth image", agent.__getitem__, 2)
+    _truncate(b.depth[0])  # the first frame is read at load time: it fails there
+    expect_error(b.depth[0], "unreadable depth image", load_dataset, kind, b.root, **b.kwargs)
+
+
+WRONG_SCALE = {  # kind -> (load keyword arguments or manifest change, "too far" or "too near")
+    "replica_multiagent": ({"manifest": {"depth_scale": 6553.5 * 1000}}, "near"),  # stored / 6553500: ~0.3 mm
+    "tum": ({"depth_scale": 1.0}, "far"),  # stored 5000/m read as metres: ~10 km
+    "icl": ({"depth_scale": 1e6}, "near"),
+    "pose_txt": ({"depth_scale": 1.0}, "far"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(WRONG_SCALE))
+def test_every_loader_warns_once_about_an_absurd_depth_scale(build, kind, caplog):
+    change, direction = WRONG_SCALE[kind]
+    b = build(kind, manifest=change.get("manifest"))
+    kwargs = {**b.kwargs, **{k: v for k, v in change.items() if k != "manifest"}}
+    with caplog.at_level(logging.WARNING, logger="cokoslam.datasets.base"):
+        ds = load_dataset(kind, b.root, **kwargs)
+    warnings = [r.getMessage() for r in caplog.records if "is the scale wrong?" in r.getMessage()]
+    assert len(warnings) == 1, warnings  # one per dataset, even with two agents sharing the scale (replica)
+    assert str(b.depth[0]) in warnings[0]
+    median = float(np.median(ds.agents[0][0].depth[ds.agents[0][0].depth > 0]))
+    assert (median > 50.0) if direction == "far" else (median < 0.05)
+    assert all(a.depth_scale_suspect for a in ds.agents.values())
+
+
+NON_RIGID = {  # kind -> (pose-file line index to replace (0-based), its 1-based number in the message, frame, text maker)
+    # a reflection: orthonormal, but det = -1 (no rotation does that)
+    "replica_multiagent": (1, 2, 1, lambda: " ".join(str(v) for v in np.diag([1.0, 1.0, -1.0, 1.0]).reshape(-1))),
+    "folder": (2, 3, 2, lambda: " ".join(str(v) for v in np.diag([-1.0, 1.0, 1.0, 1.0]).reshape(-1))),
+    "icl": (11, 12, 2, lambda: "-1 0 0 0"),  # frame 2's first matrix row: a mirrored x axis
+}
+BAD_QUATERNION = {  # kind -> (line index, 1-based number): a zero quaternion is no rotation at all
+    "tum": (2, 3, "100.0000 0 0 0 0 0 0 0"),
+    "pose_txt": (1, 2, "0.1 0.2 0.3 0 0 0 0"),
+}
+
+
+@pytest.mark.parametrize("kind", LOADERS)
+def test_every_loader_rejects_a_non_rigid_pose_naming_file_and_line(build, kind):
+    b = build(kind)
+    if kind in NON_RIGID:
+        index, line, frame, text = NON_RIGID[kind]
+        _replace_line(b.pose_file, index, text())
+        expect_error(b.pose_file, rf"line {line} \(frame {frame}\): not a rigid transform", load_dataset, kind, b.root, **b.kwargs)
+    else:
+        index, line, text = BAD_QUATERNION[kind]
+        _replace_line(b.pose_file, index, text)
+        expect_error(b.pose_file, rf"line {line}: quaternion norm 0 is not 1", load_dataset, kind, b.root, **b.kwargs)

@@ -26,6 +26,8 @@ class DatasetConfig(Section):
     stride: int = Field(1, ge=1, description="use every k-th frame")
     frame_limit: int | None = Field(None, ge=1, description="use at most this many frames per agent (after stride)")
     depth_scale: float | None = Field(None, gt=0, description="override the loader's depth scale (raw units per metre)")
+    split_agents: int = Field(1, ge=1, description="make one recorded sequence this many agents on overlapping stretches, each at its own origin")
+    split_overlap: float = Field(0.3, ge=0, lt=1, description="fraction of each split agent's frames shared with the next")
 
 
 class AgentConfig(Section):
@@ -44,6 +46,9 @@ class TrackingConfig(Section):
     odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "point_to_plane"
     odometry_iterations: list[int] = Field(default_factory=lambda: [500, 500, 500], description="per scale, coarse to fine")
     odometry_depth_max: float = Field(10.0, gt=0)
+    second_odometry_method: Literal["none", "point_to_plane", "hybrid", "intensity"] = Field(
+        "hybrid", description="tried as another candidate when the first odometry fails or disagrees with constant velocity (needs select_init)")
+    second_odometry_gate: float = Field(0.02, ge=0, description="metres of disagreement with constant velocity that trigger the second odometry")
     odometry_max_translation: float = Field(0.2, gt=0, description="metres per frame above which odometry counts as failed")
     init_error_ratio: float = Field(5.0, gt=0, description="iterations are multiplied when the initial loss exceeds this x the running median")
     extra_iterations_factor: int = Field(2, ge=1)
@@ -53,6 +58,7 @@ class TrackingConfig(Section):
     mask_invalid_depth: bool = Field(False, description="also mask the colour loss where depth is invalid")
     converge_tol: float = Field(0.0, ge=0, description="stop early when the best loss improved by less than this fraction over converge_patience steps (0 = never; the reference)")
     converge_patience: int = Field(5, ge=1)
+    select_init: bool = Field(True, description="pick the initial pose among odometry and constant velocity by the residual against the submap (false: odometry whenever it succeeds)")
 
 
 class MappingConfig(Section):
@@ -97,6 +103,12 @@ class KeyframingConfig(Section):
 
 class CompactionConfig(Section):
     enabled: bool = True
+    phase: Literal["finalize", "mapping", "both"] = Field(
+        "finalize", description="finalize: once per finished submap over all its keyframes; mapping: inside every mapping call (the paper's Algorithm 1 placement)")
+    finalize_iterations: int = Field(300, ge=0, description="finalize phase: optimisation steps over the submap's keyframes")
+    finalize_kappa: float = Field(0.68, gt=0, le=1, description="finalize phase: keep this fraction of the submap's Gaussians")
+    finalize_start: float = Field(0.0, ge=0, le=1, description="finalize phase: ADMM window start (fraction of its steps)")
+    finalize_end: float = Field(0.4, ge=0, le=1, description="finalize phase: window end; the remaining steps let the kept Gaussians recover")
     delta: float = Field(5e-4, gt=0, description="ADMM penalty parameter")
     kappa: float = Field(0.95, gt=0, le=1, description="target: keep this fraction of the Gaussians per mapping call")
     epsilon: float = Field(0.005, ge=0, description="stop when ||a - z||^2 <= epsilon")
@@ -107,6 +119,8 @@ class CompactionConfig(Section):
     def _window(self) -> "CompactionConfig":
         if self.end <= self.start:
             raise ValueError("compaction.end must be greater than compaction.start")
+        if self.finalize_end <= self.finalize_start:
+            raise ValueError("compaction.finalize_end must be greater than compaction.finalize_start")
         return self
 
 
@@ -116,9 +130,13 @@ class ServerConfig(Section):
     loop_nearest_min_cos: float = Field(0.95, ge=-1, le=1, description="nearest rule: cosine above which a loop is proposed")
     skip_adjacent: bool = Field(True, description="skip the immediately adjacent submaps of the same agent")
     max_candidates_per_submap: int = Field(3, ge=1)
+    loop_rank: Literal["similarity", "margin"] = Field(
+        "similarity", description="percentile rule: rank candidates by the most similar keyframe pair's cosine, or by the largest percentile margin")
 
 
 class RegistrationConfig(Section):
+    method: Literal["global", "icp_from_odometry"] = Field(
+        "global", description="FPFH + RANSAC then ICP with no initial pose, or ICP from the agents' own odometry frames (MAGiC-SLAM; the magic preset)")
     scene_scale: float = Field(1.0, gt=0, description="metric parameters below are multiplied by this (tuned for Replica = 1)")
     voxel_size: float = Field(0.02, gt=0)
     normal_radius: float = Field(0.04, gt=0)
@@ -149,6 +167,9 @@ class PoseGraphConfig(Section):
 
 class MergeConfig(Section):
     min_opacity: float = Field(0.005, ge=0, lt=1, description="drop Gaussians below this opacity when merging")
+    carve_margin: float = Field(0.05, ge=0, description="metres: drop Gaussians of one submap floating this far in front of a surface another submap observed (0 = off)")
+    carve_relative_margin: float = Field(0.02, ge=0, description="... or this fraction of that surface's depth, whichever is larger")
+    carve_dedupe: bool = Field(False, description="also drop later submaps' Gaussians on surfaces an earlier submap observed (server/merge.py)")
     refine_iterations: int = Field(3000, ge=0)
     refine_lr_means: float = Field(1.6e-4, gt=0)
     refine_lr_colors: float = Field(2.5e-3, gt=0)
@@ -168,6 +189,13 @@ class TransportConfig(Section):
     max_message_mb: float = Field(256.0, gt=0)
     link_rate_mbit: float | None = Field(None, gt=0, description="optional link model: rate limit in Mbit/s")
     link_loss: float = Field(0.0, ge=0, lt=1, description="optional link model: message loss rate")
+    link_duplicate: float = Field(0.0, ge=0, lt=1, description="optional link model (fault injection): probability a message is sent twice")
+    link_reorder: float = Field(0.0, ge=0, lt=1, description="optional link model (fault injection): probability a message is held back "
+                                                            "and sent after the next one")
+    hmac_secret_file: str | None = Field(
+        None, description="file holding a shared secret: every message is then HMAC-signed and verified (the secret itself never goes "
+                          "into the config, which is copied into run folders); the environment variable COKO_HMAC_SECRET, when set, wins"
+    )
 
 
 class RasterConfig(Section):

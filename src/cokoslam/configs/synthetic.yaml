@@ -29,7 +29,12 @@ registration:
   # 1 -> no loop and 806 s of RANSAC; 8 -> agent 1 within 2.65 cm / 0.44 deg, benchmarks/bm_server.py).
   scene_scale: 8
 merge:
-  # A CPU budget for the refinement (the reference runs 3000 steps on a GPU), with larger steps.
-  refine_iterations: 300
+  # A CPU budget for the refinement (the reference runs 3000 steps on a GPU), with larger steps, and
+  # opacities refined too, so Gaussians that one submap fitted and another's views contradict can
+  # fade. Measured with benchmarks/bm_server.py on a demo store (2 agents, 7 submaps): merged PSNR
+  # 32.71 dB (300 steps, opacities fixed), 33.35 (300, opacity lr 0.05), 34.10 (600, 0.05); the
+  # agents' own submaps 35.74 dB.
+  refine_iterations: 600
   refine_lr_means: 3.2e-4
   refine_lr_colors: 0.01
+  refine_lr_opacities: 0.05

@@ -108,6 +108,9 @@ class FileRGBDSequence:
     world_poses: [N, 4, 4] camera-to-world in the file's own world frame, or None. They are exposed
         as `gt_poses` relative to the first kept frame; `world_from_first` keeps that frame's pose.
     timestamps: [N] seconds, or None.
+    warn_depth_scale: warn when the first frame's median depth is implausible (a loader of several
+        sequences sharing one depth scale warns for the first suspect one only); the finding is kept
+        in `depth_scale_suspect` either way.
     """
 
     def __init__(
@@ -121,6 +124,7 @@ class FileRGBDSequence:
         world_poses: np.ndarray | None = None,
         timestamps: np.ndarray | None = None,
         options: LoadOptions = LoadOptions(),
+        warn_depth_scale: bool = True,
     ) -> None:
         if not rgb_paths:
             raise DatasetError(f"{name}: no frames")
@@ -159,7 +163,7 @@ class FileRGBDSequence:
             self.world_from_first.setflags(write=False)
         self.timestamps = None if timestamps is None else _read_only(np.asarray(timestamps, np.float64)[keep])
 
-        self._check_first_frame()
+        self.depth_scale_suspect = self._check_first_frame(warn_depth_scale)
 
     def __len__(self) -> int:
         return len(self._rgb_paths)
@@ -212,17 +216,20 @@ class FileRGBDSequence:
             )
         return rgb, raw.astype(np.float32) / np.float32(self.depth_scale)
 
-    def _check_first_frame(self) -> None:
-        """Read frame 0 once at load time: bad files fail early, and a wrong depth scale is flagged."""
+    def _check_first_frame(self, warn_depth_scale: bool) -> bool:
+        """Read frame 0 once at load time: bad files fail early, and a wrong depth scale is flagged.
+        Returns True when the median depth is implausible (warned about if `warn_depth_scale`)."""
         _, depth = self._read_native(0)
         valid = depth[depth > 0]
         if valid.size == 0:
             logger.warning("%s: first depth image has no valid pixels", self._depth_paths[0])
-            return
+            return False
         median = float(np.median(valid))
         low, high = PLAUSIBLE_MEDIAN_DEPTH_M
         if low <= median <= high:
-            return
+            return False
+        if not warn_depth_scale:
+            return True
         raw_median = median * self.depth_scale
         plausible = [s for s in COMMON_DEPTH_SCALES if low <= raw_median / s <= high]
         suggestion = min(plausible, key=lambda s: abs(np.log(raw_median / s / 2.0))) if plausible else raw_median / 2.0
@@ -231,6 +238,7 @@ class FileRGBDSequence:
             "depth_scale=%g would give %.3g m",
             self._depth_paths[0], median, self.depth_scale, suggestion, raw_median / suggestion,
         )
+        return True
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -277,3 +285,49 @@ def single_agent(kind: str, path: Path, sequence: FileRGBDSequence, notes: tuple
         name=sequence.name, agents={0: sequence}, gt_world_from_agent=world, kind=kind, path=path,
         notes=notes,
     )
+
+
+def split_into_agents(ds: MultiAgentDataset, parts: int, overlap: float) -> MultiAgentDataset:
+    """One recorded sequence as `parts` agents on consecutive, overlapping stretches of it.
+
+    The parts have equal length, the first starting at the first frame and the last ending at the
+    last, with about `overlap` of each part shared with the next, so consecutive agents see the same places. Each part starts at its own origin (its
+    first frame), exactly as separate agents would: nothing tells the server where they are
+    relative to each other; the ground-truth transforms are kept for evaluation only.
+    """
+    if parts == 1:
+        return ds
+    if len(ds.agents) != 1:
+        raise DatasetError(f"{ds.path or ds.name}: split_agents needs a single-sequence dataset, it has {len(ds.agents)} agents")
+    if not 0.0 <= overlap < 1.0:
+        raise ValueError(f"split_overlap must be in [0, 1), got {overlap}")
+    seq = ds.agents[0]
+    if not isinstance(seq, FileRGBDSequence):
+        raise DatasetError(f"{ds.path or ds.name}: cannot split a {type(seq).__name__}")
+    n = len(seq)
+    length = int(round(n / (parts - (parts - 1) * overlap)))
+    step = (n - length) / (parts - 1)  # equal parts, the last one ending at the last frame
+    if step < 1 or length < 2:
+        raise DatasetError(f"{ds.path or ds.name}: {n} frames are too few for {parts} agents with overlap {overlap}")
+    world = None if seq.gt_poses is None else seq.world_from_first @ seq.gt_poses  # [F, 4, 4] file world frame
+    size = (seq.intrinsics.width, seq.intrinsics.height)
+    agents, world_from_agent = {}, {}
+    for k in range(parts):
+        lo = int(round(k * step))
+        hi = lo + length
+        part = FileRGBDSequence(
+            f"{seq.name}[{lo}:{hi}]",
+            [seq.rgb_path(i) for i in range(lo, hi)],
+            [seq.depth_path(i) for i in range(lo, hi)],
+            seq.depth_scale,
+            seq.native_intrinsics,
+            world_poses=None if world is None else world[lo:hi],
+            timestamps=None if seq.timestamps is None else seq.timestamps[lo:hi],
+            options=LoadOptions(resize=size if size != (seq.native_intrinsics.width, seq.native_intrinsics.height) else None),
+        )
+        agents[k] = part
+        if part.world_from_first is not None:
+            world_from_agent[k] = part.world_from_first
+    notes = (*ds.notes, f"split into {parts} agents ({overlap:.0%} overlap): " + ", ".join(a.name for a in agents.values()))
+    return MultiAgentDataset(name=f"{ds.name} split {parts}", agents=agents, gt_world_from_agent=world_from_agent or None,
+                             kind=ds.kind, path=ds.path, notes=notes)

@@ -13,7 +13,7 @@ from cokoslam.errors import DatasetError
 
 from . import folder, icl, pose_txt, tum
 from ._io import find_intrinsics_file, image_size, list_images, require_dir
-from .base import LoadOptions, MultiAgentDataset, Resize
+from .base import LoadOptions, MultiAgentDataset, Resize, split_into_agents
 from .replica import AriaMultiagent, ReplicaMultiagent, agent_folders, read_synth_manifest
 
 Loader = Callable[..., MultiAgentDataset]
@@ -39,10 +39,13 @@ def load_dataset(
     resize: Resize = None,
     stride: int = 1,
     frame_limit: int | None = None,
+    split_agents: int = 1,
+    split_overlap: float = 0.3,
     **kwargs: object,
 ) -> MultiAgentDataset:
     """Load the dataset at `path` as `kind` ("auto": `detect_kind`). `resize` is (width, height), "WxH"
-    or a factor in (0, 1]; `stride` keeps every k-th frame; `frame_limit` the first F after stride.
+    or a factor in (0, 1]; `stride` keeps every k-th frame; `frame_limit` the first F after stride;
+    `split_agents` > 1 makes a single sequence that many overlapping agents (`split_into_agents`).
     Other keyword arguments go to the loader (e.g. depth_scale=, fx=, fy=, cx=, cy=, max_dt=)."""
     options = LoadOptions(resize=resize, stride=stride, frame_limit=frame_limit)
     path = Path(path)
@@ -51,7 +54,8 @@ def load_dataset(
     loader = DATASETS.get(kind)
     if loader is None:
         raise DatasetError(f"{path}: unknown dataset kind {kind!r} (known kinds: {known_kinds()})")
-    return loader(path, options, **kwargs)
+    ds = loader(path, options, **kwargs)
+    return split_into_agents(ds, split_agents, split_overlap) if split_agents > 1 else ds
 
 
 def detect_kind(path: str | Path) -> str:

@@ -158,6 +158,7 @@ class ReplicaMultiagent:
 
         agents: dict[int, FileRGBDSequence] = {}
         world: dict[int, np.ndarray] = {}
+        scale_warned = False  # the agents share one depth scale: one warning about it per dataset
         for agent_id, folder in enumerate(folders):
             results = require_dir(folder / "results", "results folder")
             rgb_paths, depth_paths = _paired_frames(results)
@@ -181,8 +182,9 @@ class ReplicaMultiagent:
                 )
             sequence = FileRGBDSequence(
                 f"{scene.name}/{folder.name}", rgb_paths, depth_paths, depth_scale, intrinsics,
-                world_poses=poses, options=options,
+                world_poses=poses, options=options, warn_depth_scale=not scale_warned,
             )
+            scale_warned = scale_warned or sequence.depth_scale_suspect
             agents[agent_id] = sequence
             assert sequence.world_from_first is not None
             world[agent_id] = sequence.world_from_first
