@@ -54,3 +54,22 @@ def test_tracking_recovers_the_camera_motion(tiny_seq):
     err = invert(gt) @ T_wc
     assert iters == 80
     assert np.linalg.norm(err[:3, 3]) < 0.5 * err_init and rotation_angle_deg(err[:3, :3]) < 1.0
+
+
+def test_initial_pose_selection_prefers_the_candidate_the_map_explains(tiny_seq):
+    # An odometry result that slid 12 cm sideways (as point-to-plane does along a wall) must lose to
+    # the motion model, and a pose that looks away from the map must not win by rendering nothing.
+    cfg, _, model, _, _ = mapped_first_frame(tiny_seq)
+    tracker = Tracker(tracker_params(cfg), tiny_seq.intrinsics, None, render_config(cfg))
+    frame = tiny_seq[2]
+    gt = tiny_seq.gt_poses[2]
+    slid = gt.copy()
+    slid[:3, 3] += slid[:3, :3] @ np.array([0.12, 0.0, 0.0])
+    away = gt.copy()
+    away[:3, :3] = gt[:3, :3] @ np.array([[-1.0, 0, 0], [0, 1, 0], [0, 0, -1]])  # turned around: empty map
+    for candidates in ([(slid, "odometry"), (gt, "constant_velocity")], [(away, "odometry"), (gt, "constant_velocity")]):
+        T, source = tracker.select_initial_pose(model, candidates, frame.rgb, frame.depth)
+        assert source == "constant_velocity" and np.allclose(T, gt)
+    # The residual itself: the true pose explains the frame better than the slid one.
+    (r_gt, cover_gt), (r_slid, _) = tracker.score_pose(model, gt, frame.rgb, frame.depth), tracker.score_pose(model, slid, frame.rgb, frame.depth)
+    assert r_gt < r_slid and cover_gt > 0.5

@@ -90,6 +90,10 @@ class Agent:
         self.n_submaps = 0
         self.timer = StageTimer()
         self._prev_frame: RGBDFrame | None = None
+        # Checkpoint hooks (`cokoslam.agent.checkpoint`): called after each finished submap is emitted,
+        # and the saved anchor pose that `resume_at` makes the next processed frame use.
+        self.on_submap_finished: Callable[[Agent], None] | None = None
+        self._resume_pose: np.ndarray | None = None
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -101,7 +105,9 @@ class Agent:
         key = (self.agent_id, frame.index)
         feature = self._timed("descriptor", self.descriptor, frame.rgb, key=key) if self.needs_every_descriptor else None
         init_source = "origin"
-        if self._prev_frame is None:
+        if self._resume_pose is not None:  # the first frame after a restart: its pose was saved
+            T_wc, init_source, self._resume_pose = self._resume_pose, "checkpoint", None
+        elif self._prev_frame is None:
             T_wc = np.eye(4)
         else:
             res = self._timed("tracking", self.tracker.track, self.submap.model, self.poses, self._prev_frame, frame)
@@ -113,6 +119,8 @@ class Agent:
         if decision.decision == "new_submap":
             if self.submap is not None:
                 self._timed("finalize", self._finalize, T_wc)
+                if self.on_submap_finished is not None:
+                    self.on_submap_finished(self)
             self.submap = Submap(self.n_submaps, GaussianModel(dtype=self.dtype))
             self.n_submaps += 1
         if decision.decision != "skip":
@@ -132,8 +140,24 @@ class Agent:
         return record
 
     def _finalize(self, next_anchor_pose: np.ndarray | None) -> None:
+        before = len(self.submap.model)
+        stats = self.mapper.compact_submap(self.submap.model, self.submap.keyframes)
+        if stats.iterations:
+            log.info("agent %d submap %d: compaction kept %d of %d Gaussians (%d steps over %d keyframes)", self.agent_id,
+                     self.submap.submap_id, stats.gaussians, before, stats.iterations, len(self.submap.keyframes))
         msg = finalize_submap(self.submap, self.mode, self.run_id, self.agent_id, self.intr, self.render_cfg, next_anchor_pose)
         self.emit(msg)
+
+    def resume_at(self, poses: list[np.ndarray], records: list[FrameRecord], next_submap_id: int, anchor_pose: np.ndarray) -> None:
+        """Continue a killed run from a checkpoint: the frames before the checkpointed one are
+        restored as they were, and the next `process` call (that frame) starts submap
+        `next_submap_id` at `anchor_pose` (a fresh keyframer starts a new submap on its first frame)."""
+        if self.records or self.submap is not None:
+            raise RuntimeError("resume_at needs a freshly built agent")
+        self.poses = [np.asarray(T, dtype=np.float64) for T in poses]
+        self.records = list(records)
+        self.n_submaps = next_submap_id
+        self._resume_pose = np.asarray(anchor_pose, dtype=np.float64)
 
     def finish(self) -> None:
         """Finalise and emit the last submap."""
@@ -145,7 +169,7 @@ def tracker_params(cfg: CokoConfig) -> TrackerParams:
     t = cfg.tracking
     return TrackerParams(t.iterations, t.w_color, t.lr_rotation, t.lr_translation, t.init_error_ratio, t.extra_iterations_factor,
                          t.filter_outlier_depth, t.outlier_depth_factor, t.alpha_power, t.mask_invalid_depth,
-                         t.converge_tol, t.converge_patience)
+                         t.converge_tol, t.converge_patience, t.select_init, t.second_odometry_gate)
 
 
 def mapper_params(cfg: CokoConfig) -> MapperParams:
@@ -170,9 +194,13 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     odometry = None
     if t.odometry == "open3d":
         odometry = RGBDOdometry(intrinsics.K, t.odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
-    tracker = Tracker(tracker_params(cfg), intrinsics, odometry, rcfg)
+    second_odometry = None
+    if t.odometry == "open3d" and t.second_odometry_method != "none":
+        second_odometry = RGBDOdometry(intrinsics.K, t.second_odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
+    tracker = Tracker(tracker_params(cfg), intrinsics, odometry, rcfg, second_odometry)
     c = cfg.compaction
-    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end) if c.enabled else None
+    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end, c.phase, c.finalize_iterations, c.finalize_kappa,
+                                  c.finalize_start, c.finalize_end) if c.enabled else None
     mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction, seed=cfg.seed + 1000 * agent_id)
     k = cfg.keyframing
     alpha, beta = CALIBRATED_THRESHOLDS[k.descriptor]

@@ -57,6 +57,12 @@ class CompactionParams:
     epsilon: float
     start: float
     end: float
+    phase: str = "mapping"  # "mapping": in every mapping call (the paper) | "finalize": once per submap | "both"
+    finalize_iterations: int = 150
+    finalize_kappa: float = 0.5
+    finalize_start: float = 0.0
+    finalize_end: float = 0.6
+    finalize_lr_scale: float = 1.0  # finalize phase: learning rates of all but the opacities, times this
 
 
 @dataclass
@@ -178,15 +184,22 @@ class Mapper:
         s = model.scales
         return (s - s.mean(dim=1, keepdim=True)).abs().mean()
 
-    def optimise(self, model: GaussianModel, keyframes: list[Keyframe], iterations: int) -> MappingStats:
-        """`keyframes[-1]` is the current keyframe; it is in every step."""
-        current, others = keyframes[-1], keyframes[:-1]
-        n_other = len(others) if self.p.keyframes_per_iteration <= 0 else min(len(others), self.p.keyframes_per_iteration - 1)
+    def optimise(self, model: GaussianModel, keyframes: list[Keyframe], iterations: int, compaction: CompactionParams | None = None,
+                 current_in_every_step: bool = True, lr: LearningRates | None = None) -> MappingStats:
+        """Optimise over `keyframes`; with `current_in_every_step`, `keyframes[-1]` (the current
+        keyframe) is in every step and the others are sampled, else all are sampled alike.
+        `compaction` runs GaussianSPA inside this call's window."""
+        if current_in_every_step:
+            current, others = [keyframes[-1]], keyframes[:-1]
+            n_other = len(others) if self.p.keyframes_per_iteration <= 0 else min(len(others), self.p.keyframes_per_iteration - 1)
+        else:
+            current, others = [], keyframes
+            n_other = len(others) if self.p.keyframes_per_iteration <= 0 else min(len(others), self.p.keyframes_per_iteration)
         model.set_requires_grad(True)
-        opt = model.make_optimizer(self.p.lr)
+        opt = model.make_optimizer(self.p.lr if lr is None else lr)
         spa, sched = None, None
-        if self.compaction is not None and iterations > 0:
-            c = self.compaction
+        if compaction is not None and iterations > 0:
+            c = compaction
             spa = GaussianSPA(c.delta, c.kappa, c.epsilon)
             sched = CompactionSchedule.for_iterations(iterations, c.start, c.end)
         removed = 0
@@ -196,7 +209,7 @@ class Mapper:
                 break
             if spa is not None and it == sched.start:
                 spa.begin(model.opacities.detach())
-            views = [current] + ([others[i] for i in self._rng.choice(len(others), n_other, replace=False)] if n_other else [])
+            views = current + ([others[i] for i in self._rng.choice(len(others), n_other, replace=False)] if n_other else [])
             loss = sum(self.view_loss(model, kf) for kf in views) / len(views)
             loss = loss + self.p.lambda_reg * self.regulariser(model)
             in_window = spa is not None and sched.start <= it < sched.end and spa.active
@@ -223,10 +236,27 @@ class Mapper:
         model.optimizer = None
         return MappingStats(0, removed, pruned, len(model), last, iterations)
 
+    def compact_submap(self, model: GaussianModel, keyframes: list[Keyframe]) -> MappingStats:
+        """GaussianSPA once over the finished submap: every keyframe is a view, the sparsity target is
+        `finalize_kappa` of the submap, and the steps after the window's end let the kept Gaussians
+        take over from the removed ones. Why: per mapping call the paper's kappa acts on the freshly
+        seeded Gaussians of one view, which the next keyframes need; over the whole submap the
+        redundant ones (seen better from elsewhere) are the ones that go."""
+        c = self.compaction
+        if c is None or c.phase not in ("finalize", "both") or c.finalize_iterations <= 0 or len(model) == 0:
+            return MappingStats(0, 0, 0, len(model), float("nan"), 0)
+        phase = CompactionParams(c.delta, c.finalize_kappa, c.epsilon, c.finalize_start, c.finalize_end)
+        # The submap is converged: smaller steps for everything but the opacities (which ADMM drives)
+        # keep a fresh Adam's first full-size steps from undoing it.
+        k, lr = c.finalize_lr_scale, self.p.lr
+        lr = LearningRates(lr.means * k, lr.quats * k, lr.log_scales * k, lr.opacity_logits, lr.f_dc * k)
+        return self.optimise(model, keyframes, c.finalize_iterations, phase, current_in_every_step=False, lr=lr)
+
     def map(self, model: GaussianModel, keyframes: list[Keyframe], new_submap: bool) -> MappingStats:
         """Seed from the current keyframe (`keyframes[-1]`), then optimise over the submap's keyframes."""
         kf = keyframes[-1]
         pixels = self.new_submap_pixels(kf) if new_submap else self.keyframe_pixels(model, kf)
         seeded = self.seed(model, kf, pixels)
-        stats = self.optimise(model, keyframes, self.p.new_submap_iterations if new_submap else self.p.iterations)
+        compaction = self.compaction if self.compaction is not None and self.compaction.phase in ("mapping", "both") else None
+        stats = self.optimise(model, keyframes, self.p.new_submap_iterations if new_submap else self.p.iterations, compaction)
         return MappingStats(seeded, stats.removed_by_compaction, stats.pruned, stats.gaussians, stats.final_loss, stats.iterations)

@@ -6,7 +6,12 @@ finalised (the link keeps it in an outbox and resends until the server acknowled
 corrections (the merged-frame anchor poses of its submaps), which it writes to its folder.
 
 Agent folder (besides what `run_agent` writes): bytes.json (what went on the wire, per message
-kind, and the link model's transmission time), corrections.json (the server's answer, if any).
+kind, and the link model's transmission time and injected faults), corrections.json (the server's
+answer, if any), checkpoint.json and acked.jsonl (for `--resume`, see `cokoslam.agent.checkpoint`).
+
+`resume=True` (after the agent process was killed): every stored submap of the checkpoint that the
+server never acknowledged goes back into the outbox, and mapping continues from the checkpointed
+frame; the work since the last finished submap is redone.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import json
 import logging
 from pathlib import Path
 
+from cokoslam.agent.checkpoint import ACKED, CHECKPOINT, AckLog, Checkpoint, CheckpointError, load_checkpoint
 from cokoslam.agent.run import AgentRunResult, run_agent
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
@@ -25,26 +31,59 @@ from cokoslam.transport.messages import DoneMessage
 log = logging.getLogger(__name__)
 
 
-def build_link(cfg: CokoConfig, endpoint: str, run_id: str, agent_id: int):
-    """The agent's network link from the transport config (the only place that reads it)."""
+def build_link(cfg: CokoConfig, endpoint: str, run_id: str, agent_id: int, zenoh_config: Path | None = None, on_acked=None):
+    """The agent's network link from the transport config (the only place that reads it).
+    `zenoh_config`: a user's Zenoh config file (TLS, authentication) merged under ours;
+    `on_acked`: called with (kind, submap id, hash) of every acknowledged message."""
     from cokoslam.transport.link_model import LinkModel
+    from cokoslam.transport.wire import resolve_secret
     from cokoslam.transport.zenoh_link import AgentLink
 
     t = cfg.transport
     model = None
-    if t.link_rate_mbit is not None or t.link_loss > 0:
-        model = LinkModel(t.link_rate_mbit, t.link_loss, seed=cfg.seed + agent_id)
+    if t.link_rate_mbit is not None or t.link_loss > 0 or t.link_duplicate > 0 or t.link_reorder > 0:
+        model = LinkModel(t.link_rate_mbit, t.link_loss, seed=cfg.seed + agent_id, duplicate=t.link_duplicate, reorder=t.link_reorder)
     return AgentLink(endpoint, run_id, agent_id, precision=t.precision, ack_timeout_s=t.ack_timeout_s,
-                     heartbeat_s=t.heartbeat_s, link=model, connect_timeout_s=t.connect_timeout_s)
+                     heartbeat_s=t.heartbeat_s, link=model, connect_timeout_s=t.connect_timeout_s,
+                     secret=resolve_secret(t.hmac_secret_file), zenoh_config=zenoh_config, on_acked=on_acked)
+
+
+def requeue_unacked(link, folder: Path, ckpt: Checkpoint, acked: set[tuple[str, int, str]]) -> list[int]:
+    """Put the stored submaps the checkpoint covers (ids below its next submap id) that the server
+    never acknowledged back into the outbox. Later files were written after the checkpoint and are
+    redone. Returns the re-queued submap ids."""
+    from cokoslam.transport.zenoh_link import message_hash
+
+    requeued = []
+    for submap_id in range(ckpt.next_submap_id):
+        path = folder / "submaps" / f"submap_{submap_id:04d}.coko"
+        if not path.is_file():
+            raise CheckpointError(f"{path}: missing, but the checkpoint says submap {submap_id} was finished")
+        data = path.read_bytes()
+        if ("submap", submap_id, message_hash(data)) not in acked:
+            link.requeue_submap(data)
+            requeued.append(submap_id)
+    return requeued
 
 
 def run_agent_node(cfg: CokoConfig, seq: RGBDDataset, agent_id: int, endpoint: str, out_dir: Path, run_id: str,
-                   progress: bool = True) -> AgentRunResult:
+                   progress: bool = True, zenoh_config: Path | None = None, resume: bool = False) -> AgentRunResult:
     folder = out_dir / f"agent_{agent_id}"
     folder.mkdir(parents=True, exist_ok=True)
-    with build_link(cfg, endpoint, run_id, agent_id) as link:
+    ack_log = AckLog(folder / ACKED)
+    ckpt = load_checkpoint(folder, run_id, agent_id, len(seq)) if resume else None
+    if resume and ckpt is None:
+        log.warning("agent %d: --resume but no %s in %s; starting from the first frame", agent_id, CHECKPOINT, folder)
+    if ckpt is None:
+        ack_log.reset()
+    acked = ack_log.acked()
+    with build_link(cfg, endpoint, run_id, agent_id, zenoh_config, on_acked=ack_log.record) as link:
+        if ckpt is not None:
+            requeued = requeue_unacked(link, folder, ckpt, acked)
+            log.info("agent %d: resuming; %d finished submap(s), re-sending the %d unacknowledged: %s", agent_id,
+                     ckpt.next_submap_id, len(requeued), requeued)
         result, agent, _ = run_agent(cfg, seq, agent_id, out_dir, run_id, progress=progress, send=link.send_submap,
-                                     status_path=folder / "status.json")
+                                     status_path=folder / "status.json", checkpoint=True, resume_from=ckpt)
         link.send_done(DoneMessage(run_id=run_id, agent_id=agent_id, n_submaps=agent.n_submaps, frames=len(seq)))
         acked = link.wait_all_acked(cfg.transport.done_timeout_s)
         write_atomic(folder / "bytes.json", json.dumps(link.bytes_report(), indent=1).encode())

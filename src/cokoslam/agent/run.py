@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from cokoslam.agent.agent import Agent, build_agent
+from cokoslam.agent.agent import Agent, FrameRecord, build_agent
+from cokoslam.agent.checkpoint import Checkpoint, checkpoint_from_agent, save_checkpoint
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
 from cokoslam.fileio import write_atomic
@@ -87,11 +88,16 @@ def run_agent(
     descriptor=None,
     send: Callable[[SubmapMessage], None] | None = None,
     status_path: Path | None = None,
+    checkpoint: bool = False,
+    resume_from: Checkpoint | None = None,
 ) -> tuple[AgentRunResult, Agent, SubmapWriter]:
     """Run one agent over its whole sequence and write its folder under `out_dir`.
 
     Every finished submap is stored in agent_<id>/submaps (the agent's own copy) and, when `send`
     is given, handed to it (the network link). `status_path` gets a progress JSON every frame.
+    `checkpoint=True` writes agent_<id>/checkpoint.json after every finished submap (after its copy
+    is stored and it is handed to `send`); `resume_from` continues from such a checkpoint (the
+    frames from its first frame on are processed again, see `cokoslam.agent.checkpoint`).
     """
     folder = out_dir / f"agent_{agent_id}"
     writer = SubmapWriter(folder / "submaps", cfg.transport.precision)
@@ -102,9 +108,22 @@ def run_agent(
             send(msg)
 
     agent = build_agent(cfg, agent_id, run_id, seq.intrinsics, emit, descriptor=descriptor)
+    if checkpoint:
+        agent.on_submap_finished = lambda a: save_checkpoint(folder, checkpoint_from_agent(a, len(seq)))
+    start = 0
+    if resume_from is not None:
+        start = resume_from.first_frame
+        records = [FrameRecord(r.frame_index, resume_from.poses[k], r.decision, r.submap_id, r.init_source, r.distance_to_keyframes,
+                               r.distance_to_anchor) for k, r in enumerate(resume_from.records)]
+        if resume_from.finished:  # killed after the last submap: nothing left to map
+            agent.poses, agent.records, agent.n_submaps = list(resume_from.poses), records, resume_from.next_submap_id
+        else:
+            agent.resume_at(list(resume_from.poses), records, resume_from.next_submap_id, resume_from.anchor_pose)
+        log.info("agent %d: resuming at frame %d of %d with submap %d", agent_id, start, len(seq), resume_from.next_submap_id)
     t0 = time.perf_counter()
-    bar = tqdm(range(len(seq)), desc=f"agent {agent_id}", unit="frame", disable=not progress, dynamic_ncols=True)
-    keyframes = 0
+    bar = tqdm(range(start, len(seq)), desc=f"agent {agent_id}", unit="frame", disable=not progress, dynamic_ncols=True,
+               initial=start, total=len(seq))
+    keyframes = sum(r.decision != "skip" for r in agent.records)
     for i in bar:
         rec = agent.process(seq[i])
         keyframes += rec.decision != "skip"
@@ -113,6 +132,8 @@ def run_agent(
             write_status(status_path, {"agent": agent_id, "frame": i + 1, "frames": len(seq), "keyframes": keyframes,
                                        "submap": rec.submap_id, "gaussians": len(agent.submap.model), "seconds": round(time.perf_counter() - t0, 2)})
     agent.finish()
+    if checkpoint:  # a kill from here on only re-sends what is unacked
+        save_checkpoint(folder, checkpoint_from_agent(agent, len(seq)))
     seconds = time.perf_counter() - t0
 
     timestamps = [float(seq.timestamps[i]) if seq.timestamps is not None else float(i) for i in range(len(seq))]
@@ -138,7 +159,8 @@ def load_configured_dataset(cfg: CokoConfig):
         raise ValueError("no dataset: pass --dataset PATH or set dataset.path in the config")
     kwargs = {} if cfg.dataset.depth_scale is None else {"depth_scale": cfg.dataset.depth_scale}
     return load_dataset(cfg.dataset.kind, cfg.dataset.path, resize=cfg.dataset.resize, stride=cfg.dataset.stride,
-                        frame_limit=cfg.dataset.frame_limit, **kwargs)
+                        frame_limit=cfg.dataset.frame_limit, split_agents=cfg.dataset.split_agents,
+                        split_overlap=cfg.dataset.split_overlap, **kwargs)
 
 
 def run_agents_locally(cfg: CokoConfig, out_dir: Path, progress: bool = True) -> list[dict]:

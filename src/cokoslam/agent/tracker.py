@@ -1,5 +1,8 @@
 """Per-frame camera tracking (DESIGN §4): odometry initialisation, then photometric refinement.
 
+The initial pose is chosen among candidates (odometry, constant velocity) by the frame-to-model
+residual at each, so an odometry result that slid along a plane loses to the motion model.
+
 The refinement optimises a small rigid correction D (quaternion + translation, Adam) applied in
 the initial camera frame, against the current submap with its Gaussians frozen: the Gaussians are
 moved into the initial camera frame once (no gradients for them), then every step transforms them
@@ -47,6 +50,8 @@ class TrackerParams:
     mask_invalid_depth: bool
     converge_tol: float = 0.0
     converge_patience: int = 5
+    select_init: bool = True
+    second_odometry_gate: float = 0.02  # metres between the first odometry and constant velocity
 
 
 @dataclass(frozen=True)
@@ -59,29 +64,71 @@ class TrackingResult:
 
 
 class Tracker:
-    def __init__(self, params: TrackerParams, intrinsics: Intrinsics, odometry: RGBDOdometry | None, render_cfg: RenderConfig) -> None:
+    def __init__(self, params: TrackerParams, intrinsics: Intrinsics, odometry: RGBDOdometry | None, render_cfg: RenderConfig,
+                 second_odometry: RGBDOdometry | None = None) -> None:
         self.p = params
         self.intr = intrinsics
         self.odometry = odometry
+        self.second_odometry = second_odometry
         self.render_cfg = render_cfg
         self._recent_losses: deque[float] = deque(maxlen=20)
 
-    def initial_pose(self, poses: list[np.ndarray], prev_frame, frame) -> tuple[np.ndarray, str]:
-        """Odometry from the previous frame; constant velocity when it fails (or is off)."""
+    def candidate_poses(self, poses: list[np.ndarray], prev_frame, frame) -> list[tuple[np.ndarray, str]]:
+        """Initial-pose candidates, preferred first: odometry from the previous frame (when it
+        succeeds), a second odometry method when the first failed or disagrees with constant
+        velocity by more than `second_odometry_gate`, then constant velocity (or the previous pose)."""
+        motion = constant_velocity(poses[-2], poses[-1]) if len(poses) >= 2 else None
+        candidates: list[tuple[np.ndarray, str]] = []
         if self.odometry is not None:
             res = self.odometry.estimate(prev_frame.rgb, prev_frame.depth, frame.rgb, frame.depth)
             if res.ok:
-                return poses[-1] @ res.T_prev_cur, "odometry"
-            log.debug("frame %d: odometry failed (%s); constant velocity", frame.index, res.reason)
-        if len(poses) >= 2:
-            return constant_velocity(poses[-2], poses[-1]), "constant_velocity"
-        return poses[-1].copy(), "identity"
+                candidates.append((poses[-1] @ res.T_prev_cur, "odometry"))
+            else:
+                log.debug("frame %d: odometry failed (%s)", frame.index, res.reason)
+            doubtful = not res.ok or (motion is not None and np.linalg.norm(candidates[0][0][:3, 3] - motion[:3, 3]) > self.p.second_odometry_gate)
+            if self.second_odometry is not None and self.p.select_init and doubtful:
+                res2 = self.second_odometry.estimate(prev_frame.rgb, prev_frame.depth, frame.rgb, frame.depth)
+                if res2.ok:
+                    candidates.append((poses[-1] @ res2.T_prev_cur, "odometry_2"))
+        candidates.append((motion, "constant_velocity") if motion is not None else (poses[-1].copy(), "identity"))
+        return candidates
 
-    def _loss(self, model_cam: tuple, q: torch.Tensor, t: torch.Tensor, gt_rgb, gt_depth, depth_valid) -> torch.Tensor:
-        means0, quats0, scales, opac, colors = model_cam
-        D = pose_from_quat_trans(q, t)
-        means, quats = means0 @ D[:3, :3].T + D[:3, 3], _rotate_quats(q, quats0)
-        out = render_gaussians(means, quats, scales, opac, colors, self.intr, torch.eye(4, dtype=means.dtype), self.render_cfg)
+    def select_initial_pose(self, model: GaussianModel, candidates: list[tuple[np.ndarray, str]], rgb, depth) -> tuple[np.ndarray, str]:
+        """The candidate that best explains the frame against the current submap.
+
+        Why: point-to-plane odometry can slide along a wall (translation parallel to a plane is
+        unobservable from its geometry) and still report success; the frame-to-model residual
+        sees the slide in the texture. Scores are residuals per unit of rendered alpha, so a pose
+        that looks at empty map does not win by rendering nothing: a candidate whose coverage is
+        below half of the best coverage is out.
+        """
+        if len(candidates) == 1 or len(model) == 0:
+            return candidates[0]
+        scored = [(self.score_pose(model, T, rgb, depth), T, source) for T, source in candidates]
+        best_cover = max(cover for (_, cover), _, _ in scored)
+        eligible = [(residual, T, source) for (residual, cover), T, source in scored if cover >= 0.5 * best_cover and np.isfinite(residual)]
+        if not eligible:
+            return candidates[0]
+        residual, T, source = min(eligible, key=lambda e: e[0])
+        return T, source
+
+    @torch.no_grad()
+    def score_pose(self, model: GaussianModel, T_wc: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[float, float]:
+        """(residual per unit of weight, mean weight) of the tracking loss at T_wc."""
+        dtype = model.dtype
+        viewmat = torch.as_tensor(invert(T_wc), dtype=dtype)
+        out = render_gaussians(model.means.detach(), model.quats.detach(), model.scales.detach(), model.opacities.detach(),
+                               model.colors.detach(), self.intr, viewmat, self.render_cfg)
+        gt_rgb = torch.as_tensor(rgb, dtype=dtype) / 255.0
+        gt_depth = torch.as_tensor(depth, dtype=dtype)
+        weighted, weight = self._residual(out, gt_rgb, gt_depth, gt_depth > 0)
+        total = float(weight.sum())
+        if total <= 0:
+            return float("inf"), 0.0
+        return float(weighted.sum()) / total, total / float(gt_depth.numel())
+
+    def _residual(self, out, gt_rgb, gt_depth, depth_valid) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-pixel weighted loss and the per-pixel weight alpha^p."""
         weight = out.alpha.detach() ** self.p.alpha_power if self.p.alpha_power > 0 else torch.ones_like(out.alpha)
         color_err = (out.rgb - gt_rgb).abs().sum(-1)
         depth_err = (out.depth - gt_depth).abs()
@@ -90,10 +137,16 @@ class Tracker:
             med = depth_err[dmask].detach().median()
             dmask = dmask & (depth_err.detach() < self.p.outlier_depth_factor * med.clamp_min(1e-6))
         cmask = depth_valid if self.p.mask_invalid_depth else torch.ones_like(depth_valid)
-        n = float(gt_depth.numel())
-        color = (weight * color_err * cmask).sum() / n
-        depth = (weight * depth_err * dmask).sum() / n
-        return self.p.w_color * color + (1.0 - self.p.w_color) * depth
+        per_pixel = self.p.w_color * color_err * cmask + (1.0 - self.p.w_color) * depth_err * dmask
+        return weight * per_pixel, weight
+
+    def _loss(self, model_cam: tuple, q: torch.Tensor, t: torch.Tensor, gt_rgb, gt_depth, depth_valid) -> torch.Tensor:
+        means0, quats0, scales, opac, colors = model_cam
+        D = pose_from_quat_trans(q, t)
+        means, quats = means0 @ D[:3, :3].T + D[:3, 3], _rotate_quats(q, quats0)
+        out = render_gaussians(means, quats, scales, opac, colors, self.intr, torch.eye(4, dtype=means.dtype), self.render_cfg)
+        weighted, _ = self._residual(out, gt_rgb, gt_depth, depth_valid)
+        return weighted.sum() / float(gt_depth.numel())
 
     def refine(self, model: GaussianModel, T_init: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """Photometric refinement of T_init against `model`; returns (T_wc, initial loss, best loss, iterations)."""
@@ -140,11 +193,22 @@ class Tracker:
         self._recent_losses.append(best[0])
         D = pose_from_quat_trans(best[1], best[2]).detach().numpy().astype(np.float64)
         D[:3, :3] = _orthonormalise(D[:3, :3])
-        T_wc = invert(D @ viewmat0.numpy().astype(np.float64))
+        T_wc = invert(D @ invert(T_init))  # in float64: viewmat0 is the float32 copy the renderer used
         return T_wc, initial, best[0], it
 
     def track(self, model: GaussianModel, poses: list[np.ndarray], prev_frame, frame) -> TrackingResult:
-        T_init, source = self.initial_pose(poses, prev_frame, frame)
+        result = self._track(model, poses, prev_frame, frame)
+        # Keep every pose exactly rigid: constant velocity multiplies three poses, so round-off in
+        # one grows geometrically over frames of it (seen: 1e-6 to 4e-2 in 30 frames).
+        result.T_wc[:3, :3] = _orthonormalise(result.T_wc[:3, :3])
+        return result
+
+    def _track(self, model: GaussianModel, poses: list[np.ndarray], prev_frame, frame) -> TrackingResult:
+        candidates = self.candidate_poses(poses, prev_frame, frame)
+        if self.p.select_init:
+            T_init, source = self.select_initial_pose(model, candidates, frame.rgb, frame.depth)
+        else:
+            T_init, source = candidates[0]
         if len(model) == 0:
             return TrackingResult(T_init, source, float("nan"), float("nan"), 0)
         T_wc, initial, final, iters = self.refine(model, T_init, frame.rgb, frame.depth)
