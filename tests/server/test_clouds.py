@@ -85,14 +85,19 @@ def test_alpha_mask_drops_uncovered_pixels(seq):
     assert 0.2 * (full > 0).sum() < (d > 0).sum() < 0.8 * (full > 0).sum()
 
 
-def test_cd_cloud_is_the_backprojected_png_depth(seq):
+def test_cd_cloud_is_the_backprojected_png_depth_where_the_submap_renders_confidently(seq):
     gt = seq[0].depth
     msg = message(seq, "cd", depth_png=encode_depth_png(gt, 5000.0), depth_scale=5000.0)
-    pts = submap_cloud(msg)
-    ref = backproject_valid(gt, seq.intrinsics)
-    assert pts.shape == ref.shape
+    pts, colours = submap_colored_cloud(msg, min_alpha=0.9)
+    covered = rendered_view(msg, RenderConfig(), 0.9)[0] > 0
+    ref = backproject_valid(np.where(covered, gt, 0.0), seq.intrinsics)
+    assert pts.shape == ref.shape and len(pts) > 0.8 * (gt > 0).sum()
     assert np.abs(pts - ref).max() < 1.5 / 5000.0 * 2  # PNG quantisation (0.2 mm steps), x/y scale with z
-    assert submap_colored_cloud(msg)[1] is None
+    # Colours (for the registration's colour check) are the submap's render at those pixels.
+    assert colours.shape == pts.shape and np.abs(colours - seq[0].rgb[covered & (gt > 0)] / 255.0).mean() < 0.08
+    # A cd submap without Gaussians: the whole PNG, no colours.
+    bare = message(seq, "cd", depth_png=encode_depth_png(gt, 5000.0), depth_scale=5000.0, gaussians={k: v[:0] for k, v in msg.gaussians.items()})
+    assert submap_colored_cloud(bare)[1] is None and len(submap_cloud(bare)) == (gt > 0).sum()
 
 
 def test_pcd_cloud_is_the_transmitted_cloud(seq):

@@ -54,3 +54,20 @@ def test_nearest_rule_threshold():
     c = SubmapDescriptors(0, 7, unit_rows([[0, 1.0, 0]]))
     assert [x.target for x in detect_loops(a, [b, c], rule="nearest", nearest_min_cos=0.95)] == [(0, 0)]
     assert detect_loops(a, [b, c], rule="nearest", nearest_min_cos=0.999) == []
+
+
+def test_similarity_ranking_keeps_a_near_duplicate_view_that_the_margin_ranks_last():
+    # The new submap spreads its keyframes widely (low self-similarity); only one of its views is
+    # a near-duplicate of the true overlap T. Wrong pairs W1..W3 are moderately similar to all of
+    # its views, so their percentile margins are larger, but none has a near-duplicate view.
+    rng = np.random.default_rng(3)
+    d = 64
+    base = unit_rows(rng.normal(size=(1, d)))[0]
+    views = unit_rows(base + 0.9 * rng.normal(size=(6, d)))
+    new = SubmapDescriptors(2, 4, views)
+    true = SubmapDescriptors(1, 0, unit_rows(np.vstack([views[0] + 0.01 * rng.normal(size=d), rng.normal(size=(5, d))])))
+    wrong = [SubmapDescriptors(0, k, cluster(unit_rows(views.mean(0, keepdims=True))[0], 6, 0.3, rng)) for k in range(3)]
+    by_margin = detect_loops(new, [true, *wrong], rank="margin", max_candidates=3)
+    by_similarity = detect_loops(new, [true, *wrong], rank="similarity", max_candidates=3)
+    assert (1, 0) not in [c.target for c in by_margin]
+    assert by_similarity[0].target == (1, 0) and by_similarity[0].score > 0.99

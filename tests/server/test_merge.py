@@ -150,3 +150,23 @@ def test_merge_of_nothing(n):
     msgs = [message(0, 0, random_raw(n, rng), [np.eye(4)])]
     res = merge_submaps(msgs, {}, 0.005)
     assert len(res.gaussians["means"]) == 0 and res.excluded == [(0, 0)]
+
+
+def test_free_space_carving_drops_only_other_submaps_gaussians_in_front_of_an_observed_surface():
+    import torch
+
+    from cokoslam.server.merge import RefineView, carve_free_space
+    from cokoslam.types import Intrinsics
+
+    intr = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+    # Submap (0, 0)'s keyframe at the origin looking down +z saw a wall at 2 m over the whole image.
+    view = RefineView((0, 0), 0, intr, torch.eye(4), torch.zeros(48, 64, 3), torch.full((48, 64), 2.0), torch.ones(48, 64, dtype=torch.bool))
+    means = np.array([[0, 0, 1.0], [0, 0, 2.0], [0, 0, 3.0], [0, 0, 1.0], [5.0, 0, 1.0], [0, 0, 1.96]], np.float32)
+    source = np.array([1, 1, 1, 0, 1, 1])  # index into included: (0, 0) is 0, (0, 1) is 1
+    g = {"means": means, "log_scales": np.full((6, 3), np.log(0.01), np.float32)}
+    keep = carve_free_space(g, source, [(0, 0), (0, 1)], [view], margin_m=0.05, relative_margin=0.02)
+    # In front of the wall (other submap): dropped. On it, behind it, the view's own, outside the image,
+    # and within the margin (1.96 + 0.01 > 2 - 0.05): kept.
+    assert keep.tolist() == [False, True, True, True, True, True]
+    dedupe = carve_free_space(g, source, [(0, 0), (0, 1)], [view], margin_m=0.05, relative_margin=0.02, dedupe_later=True)
+    assert dedupe.tolist() == [False, False, True, True, True, False]  # the later submap's copy of the wall goes too

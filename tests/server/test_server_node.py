@@ -70,17 +70,28 @@ def _malformed(valid: bytes) -> dict[str, bytes]:
     }
 
 
-@pytest.mark.slow
-def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path):
-    cfg = load_config("synthetic", ["dataset.resize=null", "merge.refine_iterations=20", "transport.ack_timeout_s=1.0",
-                                    "keyframing.mode=every_n", "keyframing.every_n=8", "keyframing.new_submap_every=20",
-                                    "mapping.new_submap_iterations=60", "mapping.iterations=10", "tracking.iterations=10"])
+FAST = ["dataset.resize=null", "merge.refine_iterations=20", "transport.ack_timeout_s=1.0",
+        "keyframing.mode=every_n", "keyframing.every_n=8", "keyframing.new_submap_every=20",
+        "mapping.new_submap_iterations=60", "mapping.iterations=10", "tracking.iterations=10"]
+
+
+@pytest.fixture(scope="module")
+def produced(tiny_scene, tmp_path_factory):
+    """The submaps two agents make of the tiny scene (mapped once for every test here)."""
+    cfg = load_config("synthetic", FAST)
     ds = load_dataset("auto", tiny_scene)
-    produced = {}
+    out = {}
     for agent_id in (0, 1):
-        _, agent, writer = run_agent(cfg, ds.agents[agent_id], agent_id, tmp_path / "agents", RUN, progress=False)
-        produced[agent_id] = writer.messages
-    assert all(len(m) >= 2 for m in produced.values())
+        _, agent, writer = run_agent(cfg, ds.agents[agent_id], agent_id, tmp_path_factory.mktemp("agents"), RUN, progress=False)
+        out[agent_id] = writer.messages
+    assert all(len(m) >= 2 for m in out.values())
+    return out
+
+
+@pytest.mark.slow
+def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path, produced):
+    cfg = load_config("synthetic", FAST)
+    ds = load_dataset("auto", tiny_scene)
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     out = tmp_path / "server"
@@ -122,3 +133,56 @@ def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path
     assert 0 in summary["merged_agents"]
     stored = sorted(p.name for p in (out / "store").rglob("*.coko"))
     assert len(stored) == sum(len(m) for m in produced.values())
+
+
+@pytest.mark.slow
+def test_signed_run_rejects_impersonation_and_unsigned_messages(tiny_scene, tmp_path, produced, monkeypatch):
+    """With an HMAC secret on both ends: agent 1's correctly signed submap published on agent 0's
+    key is rejected as key_mismatch (a shared secret does not let one agent speak for another; the
+    Zenoh ACL of docs/deployment.md stops it before the server), unsigned and wrongly signed
+    messages as unsigned / bad_signature, each counted once; the valid run still completes."""
+    secret_file = tmp_path / "coko.secret"
+    secret_file.write_text("0123456789abcdef0123456789abcdef\n")
+    secret_file.chmod(0o600)
+    monkeypatch.delenv("COKO_HMAC_SECRET", raising=False)
+    cfg = load_config("synthetic", FAST + [f"transport.hmac_secret_file={secret_file}"])
+    secret = b"0123456789abcdef0123456789abcdef"
+    ds = load_dataset("auto", tiny_scene)
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    out = tmp_path / "server"
+    result: dict = {}
+    server = threading.Thread(target=lambda: result.update(summary=run_server(cfg, endpoint, out, expect=2, run_id=RUN, progress=False,
+                                                                                 idle_timeout_s=120)), daemon=True)
+    server.start()
+    agent1_submap = produced[1][0]
+    hostile = [
+        (key_expr(RUN, 0, "submap", agent1_submap.submap_id), encode(agent1_submap, secret=secret)),  # agent 1 speaking on agent 0's key
+        (key_expr(RUN, 1, "submap", agent1_submap.submap_id), encode(agent1_submap)),  # unsigned
+        (key_expr(RUN, 1, "submap", agent1_submap.submap_id), encode(agent1_submap, secret=b"a-guessed-secret-0123456789ab")),
+    ]
+    raw = _raw_client(endpoint)
+    try:
+        for agent_id, messages in produced.items():
+            with AgentLink(endpoint, RUN, agent_id, ack_timeout_s=1.0, secret=secret) as link:
+                link.send_submap(messages[0])
+                assert link.wait_all_acked(60), "the server did not come up (or its acks did not verify)"
+                if agent_id == 0:
+                    for key, data in hostile:
+                        raw.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+                for msg in messages[1:]:
+                    link.send_submap(msg)
+                link.send_done(DoneMessage(RUN, agent_id, len(messages), len(ds.agents[agent_id])))
+                assert link.wait_all_acked(60), f"agent {agent_id}: not every message was acknowledged"
+        server.join(timeout=300)
+    finally:
+        raw.close()
+    assert not server.is_alive(), "the server did not finish"
+    transport = result["summary"]["transport"]
+    assert transport["rejected"] == {"key_mismatch": 1, "unsigned": 1, "bad_signature": 1}, transport["rejected"]
+    assert transport["signed"] is True
+    assert 0 in result["summary"]["merged_agents"] and (out / "map.ply").stat().st_size > 0
+    stored = sorted((out / "store").rglob("*.coko"))
+    assert len(stored) == sum(len(m) for m in produced.values())
+    assert all("signature" in _unpack(p.read_bytes())[0] for p in stored)
+    assert str(secret_file) in (out / "config.yaml").read_text() and secret.decode() not in (out / "config.yaml").read_text()

@@ -205,3 +205,123 @@ def test_misnamed_file_is_skipped(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="cokoslam.server.store"):
         assert SubmapStore(tmp_path).load()[0] == []
     assert "submap_7.coko" in caplog.text
+
+
+# ----------------------------------------------------------------------------------------------
+# durability and corrupt files on resume
+# ----------------------------------------------------------------------------------------------
+def test_put_writes_through_a_synced_temp_file_and_a_synced_rename(tmp_path, monkeypatch):
+    """The order that makes a crash leave the old state or the new one: write a temp file, fsync
+    it, rename it over the final name, fsync the folder; only then append the arrival line."""
+    import os
+
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        target = os.readlink(f"/proc/self/fd/{fd}")
+        events.append(("fsync", Path(target).name if not Path(target).is_dir() else "dir:" + Path(target).name))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", lambda a, b: events.append(("rename", Path(a).name, Path(b).name)) or real_replace(a, b))
+    store = SubmapStore(tmp_path / "store")
+    store.put(encode(submap(agent_id=1, submap_id=2)))
+    assert events == [
+        ("fsync", "dir:store"),  # the new agent_1/ folder's own entry
+        ("fsync", ".submap_2.coko.tmp"),
+        ("rename", ".submap_2.coko.tmp", "submap_2.coko"),
+        ("fsync", "dir:agent_1"),
+        ("fsync", "arrivals.jsonl"),
+        ("fsync", "dir:store"),  # arrivals.jsonl was created
+    ]
+    events.clear()
+    store.put(encode(submap(agent_id=1, submap_id=3, seed=3)))
+    assert events == [("fsync", ".submap_3.coko.tmp"), ("rename", ".submap_3.coko.tmp", "submap_3.coko"), ("fsync", "dir:agent_1"),
+                      ("fsync", "arrivals.jsonl")]
+
+
+def _corrupt_three(folder: Path) -> dict[str, Path]:
+    """Four stored submaps of agent 1, three of them then damaged on disk in different ways."""
+    store = SubmapStore(folder)
+    for k in range(4):
+        store.put(encode(submap(submap_id=k, seed=k)))
+    paths = {k: store.submap_path(1, k) for k in range(4)}
+    truncated, flipped, misnamed = paths[1], paths[2], paths[3]
+    truncated.write_bytes(truncated.read_bytes()[:-40])
+    data = bytearray(flipped.read_bytes())
+    data[-7] ^= 0x10  # one bit of a tensor: the content hash no longer matches
+    flipped.write_bytes(bytes(data))
+    misnamed.write_bytes(paths[0].read_bytes())  # submap 0's bytes under submap 3's name
+    return {"truncated": truncated, "bad_hash": flipped, "name_mismatch": misnamed}
+
+
+def test_resume_reports_truncated_flipped_and_misnamed_files_and_keeps_them(tmp_path, caplog):
+    damaged = _corrupt_three(tmp_path)
+    before = {p: p.read_bytes() for p in damaged.values()}
+    with caplog.at_level(logging.WARNING, logger="cokoslam.server.store"):
+        reopened = SubmapStore(tmp_path)
+        submaps, _ = reopened.load()
+    assert [m.submap_id for m in submaps] == [0]  # nothing damaged is used
+    assert {c.reason: c.path for c in reopened.corrupt} == damaged
+    for reason, path in damaged.items():
+        assert f"{path} ({reason})" in caplog.text
+        assert path.read_bytes() == before[path]  # reported, not deleted or rewritten
+    # the agents' resends replace them; the bad copies stay beside them for inspection
+    for k in (1, 2, 3):
+        assert reopened.put(encode(submap(submap_id=k, seed=k)))[1]
+    assert [m.submap_id for m in SubmapStore(tmp_path).load()[0]] == [0, 1, 2, 3]
+    for path in damaged.values():
+        assert path.with_name(path.name + ".corrupt").read_bytes() == before[path]
+
+
+def test_opening_a_store_reports_what_it_cannot_index(tmp_path):
+    damaged = _corrupt_three(tmp_path)
+    opened = SubmapStore(tmp_path)
+    # opening checks frames and hashes (not the tensors): the misnamed file is caught by its header
+    assert {c.reason for c in opened.corrupt} == {"truncated", "bad_hash", "name_mismatch"}
+    assert opened.stored_hash(1, 0) is not None and all(opened.stored_hash(1, k) is None for k in (1, 2, 3))
+    assert all(p.exists() for p in damaged.values())
+
+
+# ----------------------------------------------------------------------------------------------
+# signed stores
+# ----------------------------------------------------------------------------------------------
+SECRET = b"store-secret-0123456789abcdef"
+
+
+def test_signed_store_keeps_signatures_and_reverifies_on_resume(tmp_path):
+    store = SubmapStore(tmp_path, secret=SECRET)
+    data = encode(submap(submap_id=0), secret=SECRET)
+    assert store.put(data)[1] and store.submap_path(1, 0).read_bytes() == data
+    store.put(encode(DoneMessage(RUN, 1, 1, 30), secret=SECRET))
+    assert json.loads(store.done_path(1).read_text())["signature"]
+    submaps, done = SubmapStore(tmp_path, secret=SECRET).load()
+    assert len(submaps) == 1 and done[1].n_submaps == 1
+    with pytest.raises(WireError) as err:
+        store.put(encode(submap(submap_id=1)))  # unsigned
+    assert err.value.reason == "unsigned"
+
+
+def test_resume_with_another_secret_reports_every_file(tmp_path):
+    store = SubmapStore(tmp_path, secret=SECRET)
+    store.put(encode(submap(submap_id=0), secret=SECRET))
+    store.put(encode(DoneMessage(RUN, 1, 1, 30), secret=SECRET))
+    other = SubmapStore(tmp_path, secret=b"not-the-same-secret-01234567")
+    assert other.load() == ([], {})
+    assert sorted((c.path.name, c.reason) for c in other.corrupt) == [("done.json", "bad_signature"), ("submap_0.coko", "bad_signature")]
+
+
+def test_resume_with_a_secret_reports_unsigned_files(tmp_path):
+    plain = SubmapStore(tmp_path)  # a server that ran without a secret
+    plain.put(encode(submap(submap_id=0)))
+    plain.put(encode(DoneMessage(RUN, 1, 1, 30)))
+    signed = SubmapStore(tmp_path, secret=SECRET)
+    assert signed.load() == ([], {})
+    assert sorted(c.reason for c in signed.corrupt) == ["unsigned", "unsigned"]
+
+
+def test_store_without_a_secret_accepts_signed_messages(tmp_path):
+    store = SubmapStore(tmp_path)
+    msg, is_new = store.put(encode(submap(submap_id=0), secret=SECRET))
+    assert is_new and msg.submap_id == 0 and len(store.load()[0]) == 1

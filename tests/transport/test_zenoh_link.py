@@ -58,12 +58,14 @@ class Server:
     """A minimal server main loop on its own thread: ServerLink -> SubmapStore -> ack what is stored.
 
     `skip_first_ack` leaves the first arrival of every message unacked, forcing the agent to resend
-    (so the store sees duplicates).
+    (so the store sees duplicates). `secret` signs acks and requires signed messages;
+    `zenoh_config` is a Zenoh config file for the router (TLS, ACL).
     """
 
-    def __init__(self, endpoint, folder, run_id=RUN, skip_first_ack=False):
-        self.link = ServerLink(endpoint, run_id)
-        self.store = SubmapStore(folder)
+    def __init__(self, endpoint, folder, run_id=RUN, skip_first_ack=False, secret=None, zenoh_config=None):
+        self.link = ServerLink(endpoint, run_id, secret=secret, zenoh_config=zenoh_config)
+        self.store = SubmapStore(folder, secret=secret)
+        self.secret = secret
         self.skip_first_ack = skip_first_ack
         self.puts: list[tuple[str, int, int, bool]] = []  # (kind, agent, submap id or -1, is_new)
         self.heartbeats: list[HeartbeatMessage] = []
@@ -77,7 +79,7 @@ class Server:
             for key, data in self.link.messages(0.02):
                 try:
                     if parse_key(key).kind == "heartbeat":
-                        self.heartbeats.append(decode_checked(key, data))
+                        self.heartbeats.append(decode_checked(key, data, secret=self.secret))
                         continue
                     msg, is_new = self.store.put(data, key=key)
                 except WireError as exc:
@@ -343,3 +345,59 @@ def test_agent_rejects_foreign_messages_and_use_after_close(server, endpoint):
     link.close()  # idempotent
     with pytest.raises(TransportError):
         link.send_submap(submap(agent_id=1))
+
+
+# ----------------------------------------------------------------------------------------------
+# HMAC signatures over the link
+# ----------------------------------------------------------------------------------------------
+SECRET = b"link-secret-0123456789abcdef"
+
+
+def _wait_for(predicate, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return predicate()
+
+
+def test_signed_link_end_to_end(endpoint, tmp_path):
+    srv = Server(endpoint, tmp_path / "store", secret=SECRET)
+    try:
+        with agent(endpoint, 1, secret=SECRET) as link:
+            link.send_submap(submap(agent_id=1, submap_id=0))
+            link.send_done(DoneMessage(RUN, 1, n_submaps=1, frames=30))
+            assert link.wait_all_acked(5.0), link.pending()  # the acks were signed and verified
+            srv.link.send_poses(poses(1))
+            assert link.wait_poses(5.0).agent_id == 1
+        assert _wait_for(lambda: srv.heartbeats) and srv.rejected == []
+        stored = srv.store.submap_path(1, 0).read_bytes()
+        assert "signature" in _wire_tests.unpack(stored)[0]  # the store keeps the signed bytes
+        assert len(SubmapStore(tmp_path / "store", secret=SECRET).load()[0]) == 1
+    finally:
+        srv.close()
+
+
+def test_signing_server_rejects_unsigned_and_wrongly_signed_agents(endpoint, tmp_path):
+    srv = Server(endpoint, tmp_path / "store", secret=SECRET)
+    try:
+        with agent(endpoint, 1) as unsigned, agent(endpoint, 2, secret=b"wrong-secret-0123456789abcd") as wrong:
+            unsigned.send_submap(submap(agent_id=1, submap_id=0))
+            wrong.send_submap(submap(agent_id=2, submap_id=0))
+            assert _wait_for(lambda: {"unsigned", "bad_signature"} <= set(srv.rejected))
+            assert not unsigned.wait_all_acked(0.5) and not wrong.wait_all_acked(0.1)
+        assert srv.puts == [] and len(srv.store) == 0
+    finally:
+        srv.close()
+
+
+def test_signing_agent_ignores_unsigned_acks_and_poses(server, endpoint, caplog):
+    """`server` has no secret: it accepts the signed submap (ignoring the signature) but its acks
+    are unsigned, so an agent that has a secret does not take them. Configure both or neither."""
+    with caplog.at_level(logging.WARNING, logger="cokoslam.transport.zenoh_link"):
+        with agent(endpoint, 1, secret=SECRET) as link:
+            link.send_submap(submap(agent_id=1, submap_id=0))
+            assert _wait_for(lambda: server.puts)  # stored: a server without a secret ignores signatures
+            assert not link.wait_all_acked(0.5)
+            server.link.send_poses(poses(1))
+            assert link.wait_poses(0.5) is None
+    assert "ignoring a bad ack: unsigned" in caplog.text and "ignoring a bad pose correction: unsigned" in caplog.text

@@ -20,7 +20,8 @@ metres), so registering two clouds gives T_targetanchor_sourceanchor directly.
         which is what makes submaps of different agents overlap enough to register (measured on
         the demo scene: anchor-view overlap of inter-agent pairs <= 25 %, multi-view 45-65 %).
         Colours come with it (rendered rgb / alpha) for registration's colour check.
-  cd  - decode the transmitted lossless 16-bit depth PNG of the anchor keyframe (no colour).
+  cd  - decode the transmitted lossless 16-bit depth PNG of the anchor keyframe; colours (for the
+        colour check) from the submap rendered at the anchor, where that render is confident.
   pcd - the transmitted anchor point cloud (xyz, and rgb columns as colours).
 """
 
@@ -97,7 +98,8 @@ def decode_depth_png(png: bytes, depth_scale: float, intr: Intrinsics) -> np.nda
 
 def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = None, min_alpha: float = 0.9, views: int = 1,
                          normalize_depth: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """Points [M, 3] float64 in the anchor camera frame, and colours [M, 3] in [0, 1] or None (cd).
+    """Points [M, 3] float64 in the anchor camera frame, and colours [M, 3] in [0, 1] (None: a cd
+    submap without Gaussians, or a pcd cloud without rgb columns).
 
     `views` > 1 fuses renders of several keyframes (rd only; cd and pcd carry the anchor view only).
     """
@@ -118,7 +120,15 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
     if msg.mode == "cd":
         if msg.depth_png is None:
             raise ValueError(f"{where}: no transmitted depth PNG (cd needs msg.depth_png)")
-        return backproject_valid(decode_depth_png(msg.depth_png, msg.depth_scale, msg.intrinsics), msg.intrinsics), None
+        depth = decode_depth_png(msg.depth_png, msg.depth_scale, msg.intrinsics)
+        if msg.n_gaussians == 0:
+            return backproject_valid(depth, msg.intrinsics), None
+        # Colours for the registration's colour check come from the submap's own render at the
+        # anchor (the Gaussians travel in every mode); pixels it does not cover confidently go.
+        # Without them a wrong cd loop went through (measured: 6.1 m / 180 deg off, accepted).
+        rendered, rgb = rendered_view(msg, RenderConfig() if render_cfg is None else render_cfg, min_alpha)
+        depth = np.where(rendered > 0, depth, 0.0)
+        return backproject_valid(depth, msg.intrinsics), rgb[depth > 0]
     if msg.mode == "pcd":
         if msg.point_cloud is None:
             raise ValueError(f"{where}: no transmitted point cloud (pcd needs msg.point_cloud)")

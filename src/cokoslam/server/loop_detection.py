@@ -31,7 +31,7 @@ class SubmapDescriptors:
 class LoopCandidate:
     source: tuple[int, int]  # (agent, submap) of the new submap
     target: tuple[int, int]
-    score: float  # percentile rule: max margin; nearest rule: cosine similarity
+    score: float  # what candidates are ranked by: the max margin or the best keyframe-pair cosine (percentile rule); the cosine (nearest rule)
     votes: int  # keyframes of the source for which the rule fired
 
 
@@ -58,8 +58,14 @@ def detect_loops(
     nearest_min_cos: float = 0.95,
     skip_adjacent: bool = True,
     max_candidates: int = 3,
+    rank: Literal["margin", "similarity"] = "similarity",
 ) -> list[LoopCandidate]:
-    """Candidates for `new` against every stored submap, best first."""
+    """Candidates for `new` against every stored submap, best first.
+
+    Percentile-rule candidates are ranked by `rank`: the largest margin, or the cosine of the most
+    similar keyframe pair. Why the latter by default: on the 3-agent demo, the one true overlap of
+    agent 2 (two views 12 cm apart, cosine 0.996) had a smaller margin than three wrong pairs and
+    was cut by max_candidates; a near-duplicate view pair is the better evidence of overlap."""
     out = []
     for other in stored:
         if (other.agent_id, other.submap_id) == (new.agent_id, new.submap_id):
@@ -77,6 +83,7 @@ def detect_loops(
         margins = np.concatenate([m1[np.isfinite(m1)], m2[np.isfinite(m2)]])
         votes = int((margins > 0).sum())
         if votes:
-            out.append(LoopCandidate((new.agent_id, new.submap_id), (other.agent_id, other.submap_id), float(margins.max()), votes))
+            score = float(margins.max()) if rank == "margin" else float((new.features @ other.features.T).max())
+            out.append(LoopCandidate((new.agent_id, new.submap_id), (other.agent_id, other.submap_id), score, votes))
     out.sort(key=lambda c: -c.score)
     return out[:max_candidates]

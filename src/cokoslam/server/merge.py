@@ -213,6 +213,56 @@ def frustum_subset(means: np.ndarray, max_scale: np.ndarray, view: RefineView, m
     return torch.from_numpy(np.flatnonzero(ok))
 
 
+def carve_free_space(gaussians: dict[str, np.ndarray], source: np.ndarray, included: list[NodeId], views: list[RefineView],
+                     margin_m: float, relative_margin: float, dedupe_later: bool = False) -> np.ndarray:
+    """[N] bool keep-mask: drop Gaussians of other submaps that float in space a submap saw as empty.
+
+    Why: a submap's Gaussians are fitted only to its own keyframes; seen from another submap's
+    keyframes, the ones at its fringes (half-constrained, often large) sit in front of surfaces
+    that submap observed, and concatenating the submaps makes them cover good Gaussians (the demo's
+    merged coarse map is 9 dB below the submaps alone). Each view's own render (alpha
+    >= target_min_alpha) says where its surface is; a Gaussian of another submap whose whole 1-sigma
+    extent lies more than max(margin_m, relative_margin * depth) in front of it, at a masked pixel,
+    contradicts that observation and is removed. Measured on the demo (benchmarks/bm_server.py on its
+    store): 4.5k of 92.6k Gaussians removed, refined merged PSNR 32.47 -> 32.71 dB.
+
+    With `dedupe_later`, Gaussians of *later* submaps (in `included` order) that reach the surface
+    an earlier submap observed (not only those in front of it) are removed too: both submaps then
+    stop drawing the same surface twice, which blurs it (measured on the demo's agent 0, its own
+    poses: its submaps' keyframes 36 dB alone, 28.1 dB concatenated, 30.2 dB after this), but it
+    removes 60 % of the map and the refined map ends lower (30.88 dB), so it is off by default.
+    """
+    means = gaussians["means"].astype(np.float64)
+    sigma = np.exp(gaussians["log_scales"].astype(np.float64)).max(1)
+    keep = np.ones(len(means), dtype=bool)
+    node_index = {n: i for i, n in enumerate(included)}
+    for view in views:
+        own = node_index.get(view.node)
+        V = view.viewmat.double().numpy()
+        cam = means @ V[:3, :3].T + V[:3, 3]
+        z = cam[:, 2]
+        K = view.intrinsics
+        in_front = z > 1e-3
+        u = np.full(len(z), -1, dtype=np.int64)
+        v = np.full(len(z), -1, dtype=np.int64)
+        u[in_front] = np.floor(K.fx * cam[in_front, 0] / z[in_front] + K.cx + 0.5).astype(np.int64)
+        v[in_front] = np.floor(K.fy * cam[in_front, 1] / z[in_front] + K.cy + 0.5).astype(np.int64)
+        others = (source > own) if dedupe_later else (source != own)
+        inside = in_front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height) & others
+        idx = np.flatnonzero(inside)
+        if idx.size == 0:
+            continue
+        mask = view.mask.numpy()[v[idx], u[idx]]
+        surface = view.depth.double().numpy()[v[idx], u[idx]]
+        margin = np.maximum(margin_m, relative_margin * surface)
+        if dedupe_later:
+            floating = mask & (z[idx] - sigma[idx] < surface + margin)
+        else:
+            floating = mask & (z[idx] + sigma[idx] < surface - margin)
+        keep[idx[floating]] = False
+    return keep
+
+
 def view_loss(p: dict[str, torch.Tensor], view: RefineView, render_cfg: RenderConfig, lambda_depth: float) -> torch.Tensor:
     out = _render(p, view.intrinsics, view.viewmat, render_cfg, view.subset)
     m = view.mask

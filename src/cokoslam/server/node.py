@@ -10,6 +10,12 @@ final solve, merge, refine, write the map and trajectories, send each agent its 
 
 `resume=True` re-reads the store first (after a crash): the submaps in it go through the pipeline
 again, and agents whose messages were never acknowledged resend them (deduplicated on arrival).
+Stored files that fail re-validation are listed in server.json ("resume_corrupt") and left on disk.
+
+With an HMAC secret (`transport.hmac_secret_file` or COKO_HMAC_SECRET) unsigned or wrongly signed
+messages are rejected and counted like any other bad message, acks and pose corrections are
+signed, and the store re-verifies signatures on --resume. `zenoh_config` is a user's Zenoh config
+file (TLS, authentication, access control) merged under ours.
 """
 
 from __future__ import annotations
@@ -55,11 +61,13 @@ class ServerState:
 
 
 def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False, expect: int | None = None,
-               run_id: str | None = None, progress: bool = True, idle_timeout_s: float | None = None) -> dict:
-    """Serve until every agent is done; returns the server summary (also in out_dir/server.json)."""
+               run_id: str | None = None, progress: bool = True, idle_timeout_s: float | None = None,
+               zenoh_config: Path | None = None, ack_link=None) -> dict:
+    """Serve until every agent is done; returns the server summary (also in out_dir/server.json).
+    `ack_link`: a LinkModel injecting faults into the acks (tests)."""
     from cokoslam.server.pipeline import ServerPipeline
     from cokoslam.server.store import SubmapStore
-    from cokoslam.transport.wire import WireError
+    from cokoslam.transport.wire import WireError, resolve_secret
     from cokoslam.transport.zenoh_link import ServerLink
 
     from cokoslam.config.loader import dump_config
@@ -67,18 +75,24 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
     out_dir.mkdir(parents=True, exist_ok=True)
     if not (out_dir / "config.yaml").exists():  # `coko eval` reads the run's config from here
         dump_config(cfg, out_dir / "config.yaml")
-    store = SubmapStore(out_dir / "store")
+    secret = resolve_secret(cfg.transport.hmac_secret_file)
+    store = SubmapStore(out_dir / "store", secret=secret)
     pipeline = ServerPipeline.from_config(cfg, out_dir, progress=progress)
     state = ServerState()
     status_path = out_dir / "server_status.json"
 
     work: queue.Queue[SubmapMessage | None] = queue.Queue()
     failure: list[BaseException] = []
+    # How often this process handed each submap to the pipeline (server.json "pipeline_add_submap"):
+    # every submap exactly once, whether it came from the store on --resume or over the network.
+    registered: dict[str, int] = {}
 
     def worker() -> None:
         while (msg := work.get()) is not None:
             try:
                 state.stage = f"registering agent {msg.agent_id} submap {msg.submap_id}"
+                node = f"{msg.agent_id}/{msg.submap_id}"
+                registered[node] = registered.get(node, 0) + 1
                 for rec in pipeline.add_submap(msg):
                     state.loops_proposed += 1
                     state.loops_accepted += bool(rec.accepted)
@@ -95,14 +109,19 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
 
     thread = threading.Thread(target=worker, name="coko-server-pipeline", daemon=True)
     thread.start()
+    resume_corrupt: list[dict] = []
+    resumed_submaps = 0
     if resume:
         submaps, done = store.load()
-        log.info("resuming from %s: %d submaps, %d agents done", store.folder, len(submaps), len(done))
+        resume_corrupt = [{"path": str(c.path), "reason": c.reason} for c in store.corrupt]
+        log.info("resuming from %s: %d submaps, %d agents done, %d corrupt file(s) skipped", store.folder, len(submaps), len(done),
+                 len(resume_corrupt))
         for msg in submaps:
             ingest(msg)
         state.done.update(done)
+        resumed_submaps = len(submaps)
 
-    with ServerLink(listen, run_id=run_id) as link:
+    with ServerLink(listen, run_id=run_id, secret=secret, zenoh_config=zenoh_config, ack_link=ack_link) as link:
         log.info("server listening on %s (run %s), writing to %s", listen, run_id or "any", out_dir)
         last_activity = time.monotonic()
         while not (state.complete(expect) and work.unfinished_tasks == 0):
@@ -147,7 +166,11 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         summary = pipeline.finish()
         for agent_id in sorted(state.done):
             link.send_poses(pipeline.pose_corrections(agent_id))
-        summary["transport"] = {"rejected": state.rejected, "duplicates": state.duplicates, "sent": link.bytes_report()}
+        summary["transport"] = {"rejected": state.rejected, "duplicates": state.duplicates, "sent": link.bytes_report(),
+                                "ack_faults": None if ack_link is None else ack_link.as_dict(),
+                                "link": dict(link.stats), "signed": secret is not None, "resume_corrupt": resume_corrupt,
+                                "resumed_submaps": resumed_submaps, "stored_submaps": len(store),
+                                "pipeline_add_submap": dict(sorted(registered.items()))}
         write_atomic(out_dir / "server.json", json.dumps(summary, indent=1).encode())
         state.stage = "finished"
         write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)

@@ -39,9 +39,9 @@ from cokoslam.agent.rendering import RenderConfig
 from cokoslam.gaussians.ply import write_ply
 from cokoslam.server.clouds import submap_colored_cloud, voxel_downsample
 from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
-from cokoslam.server.merge import RefineParams, merge_submaps, refine, refine_targets
+from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
 from cokoslam.server.pose_graph import LoopEdge, PoseGraph, PoseGraphResult
-from cokoslam.server.registration import RegistrationParams, register
+from cokoslam.server.registration import RegistrationParams, register, register_from_guess
 from cokoslam.transport.messages import PoseCorrectionMessage, SubmapMessage
 
 log = logging.getLogger(__name__)
@@ -60,6 +60,7 @@ class LoopParams:
     nearest_min_cos: float = 0.95
     skip_adjacent: bool = True
     max_candidates: int = 3
+    rank: str = "similarity"
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,10 @@ class ServerParams:
     cloud_views: int = 8  # rd: keyframe renders fused into a submap's cloud (1 = the anchor view only, the paper)
     rd_normalize_depth: bool = False  # rd: divide rendered depth by alpha (see server/clouds.py for why not by default)
     use_colors: bool = True  # colour check in registration where clouds have colours (rd, pcd)
+    registration_method: str = "global"  # "global" (FPFH + RANSAC + ICP) | "icp_from_odometry" (the magic baseline)
+    carve_margin_m: float = 0.05  # merge: free-space carving margin (0 = off), see merge.carve_free_space
+    carve_relative_margin: float = 0.02
+    carve_dedupe: bool = False
 
 
 def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | None = None) -> ServerParams:
@@ -90,7 +95,7 @@ def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | 
     `refine_iterations` / `cloud_views` override merge.refine_iterations / registration.rd_views
     (tests and benchmarks use small values)."""
     s, r, g, m = cfg.server, cfg.registration, cfg.pose_graph, cfg.merge
-    loop = LoopParams(s.loop_rule, s.loop_percentile, s.loop_nearest_min_cos, s.skip_adjacent, s.max_candidates_per_submap)
+    loop = LoopParams(s.loop_rule, s.loop_percentile, s.loop_nearest_min_cos, s.skip_adjacent, s.max_candidates_per_submap, s.loop_rank)
     reg = RegistrationParams(
         voxel_size=r.voxel_size, normal_radius=r.normal_radius, fpfh_radius=r.fpfh_radius, ransac_distance=r.ransac_distance,
         ransac_iterations=r.ransac_iterations, ransac_confidence=r.ransac_confidence, edge_length_ratio=r.edge_length_ratio,
@@ -102,7 +107,8 @@ def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | 
     ref = RefineParams(iterations=iterations, lr_means=m.refine_lr_means, lr_colors=m.refine_lr_colors, prune_opacity=m.prune_opacity,
                        lr_opacity=m.refine_lr_opacities, seed=cfg.seed)
     return ServerParams(loop, reg, r.rd_min_alpha, graph, m.min_opacity, ref, cloud_views=r.rd_views if cloud_views is None else cloud_views,
-                        use_colors=r.color_check, rd_normalize_depth=r.rd_normalize_depth)
+                        use_colors=r.color_check, rd_normalize_depth=r.rd_normalize_depth, registration_method=r.method,
+                        carve_margin_m=m.carve_margin, carve_relative_margin=m.carve_relative_margin, carve_dedupe=m.carve_dedupe)
 
 
 @dataclass
@@ -231,7 +237,7 @@ class ServerPipeline:
 
             t0 = time.perf_counter()
             lp = self.p.loop
-            cands = detect_loops(self.descriptors[node], stored, lp.rule, lp.percentile, lp.nearest_min_cos, lp.skip_adjacent, lp.max_candidates)
+            cands = detect_loops(self.descriptors[node], stored, lp.rule, lp.percentile, lp.nearest_min_cos, lp.skip_adjacent, lp.max_candidates, lp.rank)
             self.timing["loop_detection"] += time.perf_counter() - t0
             log.info("submap %s: %d Gaussians, %d keyframes, %d loop candidates %s", node, msg.n_gaussians, len(msg.keyframe_ids),
                      len(cands), [c.target for c in cands])
@@ -254,7 +260,13 @@ class ServerPipeline:
             self.timing["registration"] += seconds
             log.warning("loop %s -> %s rejected: no cloud (%s)", source, target, exc)
             return LoopRecord(source, target, score, False, f"no cloud: {exc}", seconds=seconds)
-        res = register(cs, ct, self.p.registration, col_s, col_t)
+        if self.p.registration_method == "icp_from_odometry":
+            # The guess assumes both anchors are in one frame: true within an agent (its odometry),
+            # arbitrary between agents that each start at their own origin.
+            guess = np.linalg.inv(self.submaps[target].anchor_pose) @ self.submaps[source].anchor_pose
+            res = register_from_guess(cs, ct, guess, self.p.registration, col_s, col_t)
+        else:
+            res = register(cs, ct, self.p.registration, col_s, col_t)
         seconds = time.perf_counter() - t0
         self.timing["registration"] += seconds
         rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds,
@@ -321,10 +333,17 @@ class ServerPipeline:
             merged = merge_submaps(msgs, res.poses, self.p.merge_min_opacity, progress=self.progress)
             self.timing["merge"] = merged.seconds
             g = merged.gaussians
-            write_ply(self.out_dir / "map_coarse.ply", g["means"], g["quats"], g["log_scales"], g["opacity_logits"], g["f_dc"])
 
             t0 = time.perf_counter()
             views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress)
+            carved = 0
+            if self.p.carve_margin_m > 0:
+                keep = carve_free_space(g, merged.source, merged.included, views, self.p.carve_margin_m, self.p.carve_relative_margin,
+                                        self.p.carve_dedupe)
+                carved = int((~keep).sum())
+                g = {k: v[keep] for k, v in g.items()}
+                log.info("merge: carved %d Gaussians floating in space other submaps saw as empty", carved)
+            write_ply(self.out_dir / "map_coarse.ply", g["means"], g["quats"], g["log_scales"], g["opacity_logits"], g["f_dc"])
             refined = refine(g, views, self.p.refine, self.render_cfg, progress=self.progress)
             self.timing["refine"] = time.perf_counter() - t0
             r = refined.gaussians

@@ -129,6 +129,31 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
     T_coarse = np.asarray(ransac.transformation)
     if ransac.fitness <= 0:
         return fail("RANSAC found no consistent match")
+    return _refine_and_check(src, tgt, T_coarse, float(ransac.fitness), p, use_colors, t0, check_correction=True)
+
+
+def register_from_guess(source_points: np.ndarray, target_points: np.ndarray, T_guess: np.ndarray, p: RegistrationParams = RegistrationParams(),
+                        source_colors: np.ndarray | None = None, target_colors: np.ndarray | None = None) -> RegistrationResult:
+    """ICP only, from an initial guess (MAGiC-SLAM's registration, the `magic` preset's baseline).
+
+    The guess comes from the agents' own odometry frames. Between agents that do not share an
+    origin it is arbitrary, which is the failure this baseline shows."""
+    t0 = time.perf_counter()
+    if len(source_points) < 100 or len(target_points) < 100:
+        return RegistrationResult(np.eye(4), 0.0, float("inf"), 0.0, 0, np.zeros((6, 6)), False,
+                                  f"too few points ({len(source_points)}, {len(target_points)})", time.perf_counter() - t0)
+    use_colors = source_colors is not None and target_colors is not None
+    src = _cloud(source_points, source_colors if use_colors else None)
+    tgt = _cloud(target_points, target_colors if use_colors else None)
+    return _refine_and_check(src, tgt, np.asarray(T_guess, dtype=np.float64), float("nan"), p, use_colors, t0, check_correction=False)
+
+
+def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: RegistrationParams, use_colors: bool, t0: float,
+                      check_correction: bool) -> RegistrationResult:
+    """Coarse-to-fine point-to-plane ICP from T_coarse, then the acceptance tests."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
     # Fine stage: point-to-plane ICP from the RANSAC pose, coarse to fine: 4x and 2x icp_distance on
     # clouds at half the coarse voxel, then icp_distance on clouds at a quarter of it. RANSAC on
     # coarse voxels can be tens of centimetres off; one ICP at the final small distance then has
@@ -165,9 +190,9 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
         reasons.append(f"inlier RMSE {icp.inlier_rmse:.4f} > {p.max_inlier_rmse}")
     # Without colours, a large ICP move from RANSAC is a sign of sliding into a wrong minimum. With
     # colours the final pose is verified directly, and RANSAC on coarse voxels is often this far off.
-    if not use_colors and (correction_m > p.max_icp_correction_m or correction_deg > p.max_icp_correction_deg):
+    if check_correction and not use_colors and (correction_m > p.max_icp_correction_m or correction_deg > p.max_icp_correction_deg):
         reasons.append(f"ICP moved {correction_m:.3f} m / {correction_deg:.1f} deg from RANSAC")
     if use_colors and (color_agreement or 0.0) < p.min_color_agreement:
         reasons.append(f"colour agreement {color_agreement or 0.0:.2f} < {p.min_color_agreement}")
-    return RegistrationResult(T, float(icp.fitness), float(icp.inlier_rmse), float(ransac.fitness), n_corr, info,
+    return RegistrationResult(T, float(icp.fitness), float(icp.inlier_rmse), ransac_fitness, n_corr, info,
                               not reasons, "; ".join(reasons) or "ok", time.perf_counter() - t0, color_agreement)

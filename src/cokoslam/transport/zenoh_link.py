@@ -16,6 +16,10 @@ an ack with the same (agent, submap, content hash) comes back, and a background 
 what is unacked after `ack_timeout_s`. An ack for a done message carries submap_id = -1 and the
 done message's content hash. The server deduplicates (see `cokoslam.server.store`).
 
+Security (docs/deployment.md): with an HMAC secret every message is signed and every received one
+verified (`wire`); with a user's Zenoh config file (`zenoh_config=`, `coko server|agent
+--zenoh-config`) TLS, mTLS, authentication and the router's access control come from Zenoh itself.
+
 Threads: Zenoh calls subscriber callbacks on its own threads. Both links keep those callbacks
 tiny: the agent's only decode an ack or a pose correction and update a dict or a queue; the
 server's only enqueue raw bytes, which the server's main loop takes with `ServerLink.next_message` /
@@ -32,6 +36,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import zenoh
@@ -115,9 +120,10 @@ def check_key(key: str, msg: Message) -> KeyInfo:
     return info
 
 
-def decode_checked(key: str, data: bytes, limits: WireLimits = WireLimits()) -> Message:
-    """`wire.decode` plus `check_key`: the one call a receiver needs. Raises WireError."""
-    msg = decode(data, limits)
+def decode_checked(key: str, data: bytes, limits: WireLimits = WireLimits(), secret: bytes | None = None) -> Message:
+    """`wire.decode` (verifying the signature when `secret` is given) plus `check_key`: the one call
+    a receiver needs. Raises WireError."""
+    msg = decode(data, limits, secret)
     check_key(key, msg)
     return msg
 
@@ -178,39 +184,68 @@ def _check_endpoint(endpoint: str) -> None:
         raise TransportError(f"endpoint {endpoint!r} is not a Zenoh locator like tcp/127.0.0.1:7447")
 
 
-def _base_config(mode: str) -> zenoh.Config:
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", "false")  # the endpoint is given; discover nothing
+class _Config:
+    """The Zenoh config we build, on top of an optional user file (JSON5/JSON/YAML, Zenoh's own
+    schema: TLS, authentication, access control, ...). `set` writes one of our settings unless the
+    file set that key itself (its value differs from Zenoh's default): the file wins, so a user can
+    change our endpoints, retry or size limits; only `mode` is fixed by our topology."""
+
+    def __init__(self, mode: str, user_file: Path | str | None) -> None:
+        self.user_file = None if user_file is None else Path(user_file)
+        if self.user_file is None:
+            self.config = zenoh.Config()
+        else:
+            if not self.user_file.is_file():
+                raise TransportError(f"{self.user_file}: Zenoh config file not found")
+            try:
+                self.config = zenoh.Config.from_file(str(self.user_file))
+            except zenoh.ZError as exc:
+                raise TransportError(f"{self.user_file}: not a valid Zenoh config ({_short(exc)})") from None
+        self._defaults = zenoh.Config()
+        user_mode = json.loads(self.config.get_json("mode"))  # get_json returns JSON text
+        if self.user_file is not None and user_mode not in (None, mode):
+            raise TransportError(f"{self.user_file}: sets mode {user_mode}, but this end of a Coko link must be a {mode}")
+        self.config.insert_json5("mode", json.dumps(mode))
+
+    def set(self, key: str, value_json5: str) -> None:
+        if self.user_file is not None and self.config.get_json(key) != self._defaults.get_json(key):
+            log.info("zenoh: %s from %s", key, self.user_file)
+            return
+        self.config.insert_json5(key, value_json5)
+
+
+def _base_config(mode: str, user_file: Path | str | None = None) -> _Config:
+    config = _Config(mode, user_file)
+    config.set("scouting/multicast/enabled", "false")  # the endpoint is given; discover nothing
     return config
 
 
-def _open_client(endpoint: str, connect_timeout_s: float) -> zenoh.Session:
+def _open_client(endpoint: str, connect_timeout_s: float, zenoh_config: Path | str | None = None) -> zenoh.Session:
     """A client session connected to the server's router, or TransportError after `connect_timeout_s`."""
     _check_endpoint(endpoint)
-    config = _base_config("client")
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("connect/timeout_ms", str(max(1, int(connect_timeout_s * 1000))))
-    config.insert_json5("connect/exit_on_failure", "true")
+    config = _base_config("client", zenoh_config)
+    config.set("connect/endpoints", json.dumps([endpoint]))
+    config.set("connect/timeout_ms", str(max(1, int(connect_timeout_s * 1000))))
+    config.set("connect/exit_on_failure", "true")
     # Retry often: an agent may start before the server, and must come back quickly after a server restart.
-    config.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+    config.set("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     try:
-        return zenoh.open(config)
+        return zenoh.open(config.config)
     except zenoh.ZError as exc:
         raise TransportError(f"cannot reach the Coko server at {endpoint} within {connect_timeout_s:g} s ({_short(exc)})") from None
 
 
-def _open_router(listen: str, max_message_bytes: int) -> zenoh.Session:
+def _open_router(listen: str, max_message_bytes: int, zenoh_config: Path | str | None = None) -> zenoh.Session:
     """A router session listening on `listen`, or TransportError if the endpoint cannot be bound."""
     _check_endpoint(listen)
-    config = _base_config("router")
-    config.insert_json5("listen/endpoints", json.dumps([listen]))
-    config.insert_json5("listen/exit_on_failure", "true")
-    config.insert_json5("scouting/delay", "0")  # a router otherwise waits 500 ms in open() for scouting we do not do
+    config = _base_config("router", zenoh_config)
+    config.set("listen/endpoints", json.dumps([listen]))
+    config.set("listen/exit_on_failure", "true")
+    config.set("scouting/delay", "0")  # a router otherwise waits 500 ms in open() for scouting we do not do
     # Refuse oversized messages in Zenoh itself, before they are reassembled in memory (64 KiB slack for framing).
-    config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes) + 65536))
+    config.set("transport/link/rx/max_message_size", str(int(max_message_bytes) + 65536))
     try:
-        return zenoh.open(config)
+        return zenoh.open(config.config)
     except zenoh.ZError as exc:
         raise TransportError(f"cannot listen on {listen} ({_short(exc)})") from None
 
@@ -244,6 +279,9 @@ class AgentLink:
     every `ack_timeout_s` and sends a heartbeat every `heartbeat_s`; we chose a thread over a
     `pump()` because the agent's main loop is busy mapping for seconds at a time and heartbeats
     must not wait for it. `link` (a LinkModel) is applied before every put, resends included.
+    `on_acked(kind, submap_id, content_hash)` is called (on a Zenoh thread) when a pending message
+    is acknowledged; the agent node records acks there for `--resume`. `requeue_submap` puts a
+    stored submap back into the outbox after a restart.
     """
 
     def __init__(
@@ -256,6 +294,9 @@ class AgentLink:
         heartbeat_s: float = 1.0,
         link: LinkModel | None = None,
         connect_timeout_s: float = 30.0,
+        secret: bytes | None = None,
+        zenoh_config: Path | str | None = None,
+        on_acked: Callable[[str, int, str], None] | None = None,
     ) -> None:
         if precision not in ("fp32", "fp16"):
             raise ValueError(f"precision must be fp32 or fp16, got {precision!r}")
@@ -268,6 +309,8 @@ class AgentLink:
         self.ack_timeout_s = float(ack_timeout_s)
         self.heartbeat_s = float(heartbeat_s)
         self.link = link
+        self.on_acked = on_acked  # (kind, submap id, hash) of each newly acked message, on a Zenoh thread
+        self.secret = secret  # signs what we send; acks and poses must then be signed too
         self.status = "mapping"  # reported in heartbeats; "done" after send_done
         self.bytes = ByteCounter(AGENT_KINDS)
         self.conflicts: list[tuple[int, str, str]] = []  # (submap id, our hash, server's hash)
@@ -280,7 +323,7 @@ class AgentLink:
         self._stop = threading.Event()
         self._closed = False
 
-        self._session = _open_client(endpoint, connect_timeout_s)
+        self._session = _open_client(endpoint, connect_timeout_s, zenoh_config)
         try:
             self._subs = [
                 self._session.declare_subscriber(self._ack_key, self._on_ack),
@@ -298,13 +341,22 @@ class AgentLink:
     def send_submap(self, msg: SubmapMessage) -> str:
         """Encode, keep in the outbox until acked, publish once now. Returns the content hash."""
         self._check_own(msg)
-        return self._enqueue("submap", msg.submap_id, key_expr(self.run_id, self.agent_id, "submap", msg.submap_id), encode(msg, self.precision))
+        return self._enqueue("submap", msg.submap_id, key_expr(self.run_id, self.agent_id, "submap", msg.submap_id), encode(msg, self.precision, self.secret))
 
     def send_done(self, msg: DoneMessage) -> str:
         """Like `send_submap`: the done message stays in the outbox until the server acks it."""
         self._check_own(msg)
         self.status = "done"
-        return self._enqueue("done", DONE_SUBMAP_ID, key_expr(self.run_id, self.agent_id, "done"), encode(msg, self.precision))
+        return self._enqueue("done", DONE_SUBMAP_ID, key_expr(self.run_id, self.agent_id, "done"), encode(msg, self.precision, self.secret))
+
+    def requeue_submap(self, data: bytes) -> str:
+        """Put an already encoded submap of this agent (its own stored copy, after a restart) back
+        into the outbox; it is sent now and resent until acked. Returns the content hash."""
+        header, _ = parse_header(data)
+        if header["kind"] != "submap" or header["run_id"] != self.run_id or header["agent_id"] != self.agent_id:
+            raise ValueError(f"not a submap of run {self.run_id!r} agent {self.agent_id}: {header['kind']} of agent {header['agent_id']}")
+        submap_id = int(header["submap_id"])
+        return self._enqueue("submap", submap_id, key_expr(self.run_id, self.agent_id, "submap", submap_id), data)
 
     def _check_own(self, msg: Message) -> None:
         if msg.run_id != self.run_id or msg.agent_id != self.agent_id:
@@ -325,11 +377,16 @@ class AgentLink:
         return content_hash
 
     def _transmit(self, kind: str, key: str, data: bytes, resent: bool) -> bool:
-        """One attempt: the link model may drop it (not put, not counted as bytes); else put and count."""
-        if self.link is not None:
-            delivered, _ = self.link.transmit(len(data))
-            if not delivered:
-                return False
+        """One attempt through the link model, which may drop, duplicate or hold it back (a held
+        message is put after the next one); what it lets through is put and counted."""
+        item = (kind, key, data, resent)
+        to_put = [item] if self.link is None else self.link.route(item, len(data))
+        delivered = bool(to_put)
+        for it in to_put:
+            delivered = self._put(*it) and delivered
+        return delivered
+
+    def _put(self, kind: str, key: str, data: bytes, resent: bool) -> bool:
         try:
             congestion = zenoh.CongestionControl.DROP if kind == "heartbeat" else zenoh.CongestionControl.BLOCK
             self._session.put(key, data, congestion_control=congestion)
@@ -342,7 +399,7 @@ class AgentLink:
     def _send_heartbeat(self) -> None:
         msg = HeartbeatMessage(self.run_id, self.agent_id, self._heartbeat_seq, self.status)
         self._heartbeat_seq += 1
-        self._transmit("heartbeat", key_expr(self.run_id, self.agent_id, "heartbeat"), encode(msg), resent=False)
+        self._transmit("heartbeat", key_expr(self.run_id, self.agent_id, "heartbeat"), encode(msg, secret=self.secret), resent=False)
 
     def _run(self) -> None:
         """Resend what is unacked after ack_timeout_s; heartbeat every heartbeat_s."""
@@ -365,7 +422,7 @@ class AgentLink:
     # -- receiving (Zenoh threads) ---------------------------------------------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            msg = decode_checked(str(sample.key_expr), sample.payload.to_bytes())
+            msg = decode_checked(str(sample.key_expr), sample.payload.to_bytes(), secret=self.secret)
             if not isinstance(msg, AckMessage):
                 raise WireError("bad_kind", f"a {msg.kind} on the ack key")
         except WireError as exc:
@@ -383,10 +440,15 @@ class AgentLink:
                 self.conflicts.append((msg.submap_id, pending.content_hash, msg.content_hash))
             del self._outbox[(kind, msg.submap_id)]
             self._cond.notify_all()
+        if self.on_acked is not None:
+            try:
+                self.on_acked(kind, msg.submap_id, msg.content_hash)
+            except Exception:  # noqa: BLE001 - a Zenoh thread must not die; the agent re-sends what it did not record
+                log.exception("agent %d: recording the ack of %s %d failed", self.agent_id, kind, msg.submap_id)
 
     def _on_poses(self, sample: zenoh.Sample) -> None:
         try:
-            msg = decode_checked(str(sample.key_expr), sample.payload.to_bytes())
+            msg = decode_checked(str(sample.key_expr), sample.payload.to_bytes(), secret=self.secret)
             if not isinstance(msg, PoseCorrectionMessage):
                 raise WireError("bad_kind", f"a {msg.kind} on the poses key")
         except WireError as exc:
@@ -435,6 +497,8 @@ class AgentLink:
         left = self.pending()
         if left:
             log.warning("agent %d: closing with %d unacked message(s): %s", self.agent_id, len(left), left[:5])
+        for item in self.link.flush() if self.link is not None else []:
+            self._put(*item)  # held back by a reorder: late, not lost
         for sub in self._subs:
             sub.undeclare()
         self._session.close()
@@ -455,7 +519,8 @@ class ServerLink:
     Received (key, raw bytes) pairs are either handed to `on_message` (called on a Zenoh thread; an
     exception is logged, never propagated) or, when `on_message` is None, queued for the server's
     main loop to take with `next_message` / `messages`. Nothing is decoded here: the receiver calls
-    `decode_checked` (or `SubmapStore.put(data, key=key)`). A message identical to one still waiting
+    `decode_checked` (or `SubmapStore.put(data, key=key)`), which verifies signatures; `secret` here
+    only signs the acks and pose corrections sent. A message identical to one still waiting
     in the queue under the same key (an agent's resend while the server is busy) is not queued
     twice, so a slow server does not pile up copies of large submaps.
     """
@@ -466,8 +531,13 @@ class ServerLink:
         run_id: str | None = None,
         on_message: Callable[[str, bytes], None] | None = None,
         max_message_bytes: int = WireLimits().max_message_bytes,
+        secret: bytes | None = None,
+        zenoh_config: Path | str | None = None,
+        ack_link: LinkModel | None = None,
     ) -> None:
         self.listen = listen
+        self.ack_link = ack_link  # fault injection on the acks (loss, duplication, reordering)
+        self.secret = secret
         self.run_id = run_id
         self.on_message = on_message
         self.bytes = ByteCounter(SERVER_KINDS)
@@ -479,7 +549,7 @@ class ServerLink:
         self._queued: dict[str, bytes] = {}  # key -> the newest bytes waiting under it
         self._cond = threading.Condition()
         self._closed = False
-        self._session = _open_router(listen, max_message_bytes)
+        self._session = _open_router(listen, max_message_bytes, zenoh_config)
         try:
             # REMOTE only: the server's own acks and poses match the pattern too.
             self._sub = self._session.declare_subscriber(self._pattern, self._on_sample, allowed_origin=zenoh.Locality.REMOTE)
@@ -555,11 +625,17 @@ class ServerLink:
             raise TypeError(f"expected a {kind} message, got {msg.kind}")
         if self.run_id is not None and msg.run_id != self.run_id:
             raise ValueError(f"message of run {msg.run_id!r} on the server of run {self.run_id!r}")
-        data = encode(msg)
+        data = encode(msg, secret=self.secret)
+        item = (kind, key_expr(msg.run_id, msg.agent_id, kind), data)
+        # Faults apply to acks only: pose corrections are sent once at the end and have no resend.
+        for it in [item] if self.ack_link is None or kind != "ack" else self.ack_link.route(item, len(data)):
+            self._put(*it)
+
+    def _put(self, kind: str, key: str, data: bytes) -> None:
         try:
-            self._session.put(key_expr(msg.run_id, msg.agent_id, kind), data, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot send a {kind} to agent {msg.agent_id} ({_short(exc)})") from None
+            raise TransportError(f"cannot send a {kind} to {key} ({_short(exc)})") from None
         self.bytes.add(kind, data)
 
     def bytes_report(self) -> dict:
@@ -569,6 +645,11 @@ class ServerLink:
     def close(self) -> None:
         if self._closed:
             return
+        for item in self.ack_link.flush() if self.ack_link is not None else []:
+            try:
+                self._put(*item)  # an ack held back by a reorder: late, not lost
+            except TransportError as exc:
+                log.warning("server: %s", exc)
         self._closed = True
         self._sub.undeclare()
         self._session.close()
