@@ -8,8 +8,10 @@ import copy
 import numpy as np
 import pytest
 
-from cokoslam.evaluation.plots import RenderSample, bytes_per_agent, render_vs_gt, topview_plane, trajectories_topview
-from cokoslam.evaluation.report import format_table, write_report
+from cokoslam.evaluation.plots import (
+    MapPoints, RenderSample, bytes_per_agent, keyframe_timeline, render_vs_gt, topview_plane, trajectories_topview,
+)
+from cokoslam.evaluation.report import PLOT_CAPTIONS, format_table, write_report
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -103,3 +105,103 @@ def test_report_without_render_or_merge():
     m["merge"].update(merged_agents=[0], relative_pose_error={}, keyframe_ate=None)
     text = format_table(m)
     assert "RPE" not in text and "merged map (train)" not in text
+
+
+def _pixels(path) -> np.ndarray:
+    from matplotlib.image import imread
+
+    return imread(str(path))[..., :3]  # [H, W, 3] float in [0, 1]
+
+
+def _has_colour(image: np.ndarray, rgb, tol: float = 0.04) -> bool:
+    return bool((np.abs(image - np.asarray(rgb)[:3]).max(-1) < tol).any())
+
+
+def _room_map(n: int, opacity_logit: float) -> MapPoints:
+    """n pure-red Gaussians spread over a 4 m x 4 m floor (camera frame: y is down), all of one opacity."""
+    rng = np.random.default_rng(2)
+    means = np.stack([rng.uniform(-2, 2, n), rng.normal(0, 0.01, n), rng.uniform(-2, 2, n)], 1)
+    f_dc = np.tile([(1.0 - 0.5) / 0.28209479, (0.0 - 0.5) / 0.28209479, (0.0 - 0.5) / 0.28209479], (n, 1))
+    return MapPoints.from_raw({"means": means, "f_dc": f_dc, "opacity_logits": np.full(n, opacity_logit)})
+
+
+def test_map_points_from_raw_and_the_drawn_subset():
+    points = MapPoints.from_raw({"means": np.zeros((3, 3)), "f_dc": np.array([[0.0, 0, 0], [10, 10, 10], [-10, -10, -10]]),
+                                 "opacity_logits": np.array([0.0, 5.0, -5.0])})
+    assert np.allclose(points.rgb, [[0.5] * 3, [1.0] * 3, [0.0] * 3])  # SH0 -> RGB, clipped
+    assert np.allclose(points.opacity, [0.5, 1 / (1 + np.exp(-5.0)), 1 / (1 + np.exp(5.0))])
+    means, rgb = points.drawn()
+    assert len(means) == 1 and np.allclose(rgb, [[1.0, 1.0, 1.0]])  # only opacity > 0.5 is drawn
+    room = _room_map(1000, 4.0)
+    first, again = room.drawn(max_points=100), room.drawn(max_points=100)
+    assert len(first[0]) == 100 and np.array_equal(first[0], again[0])  # fixed seed: the same subset every time
+    assert len(room.drawn(max_points=5000)[0]) == 1000
+
+
+def test_trajectories_topview_draws_the_map_under_the_trajectories(tmp_path):
+    t = np.linspace(0, np.pi, 20)
+    est = {0: np.stack([np.cos(t), 0 * t, np.sin(t)], 1)}
+    plain = _pixels(trajectories_topview(tmp_path / "plain.png", est, title="t"))
+    over_map = _pixels(trajectories_topview(tmp_path / "map.png", est, title="t", background=_room_map(3000, 4.0)))
+    assert plain.shape != over_map.shape or not np.array_equal(plain, over_map)
+    reddish = (over_map[..., 0] > 0.8) & (over_map[..., 1] < 0.75) & (over_map[..., 2] < 0.75)  # light red points
+    assert reddish.sum() > 200 and not ((plain[..., 0] > 0.8) & (plain[..., 1] < 0.75) & (plain[..., 2] < 0.75)).any()
+    # A map of faint Gaussians only draws nothing: the image is the one without a map.
+    faint = _pixels(trajectories_topview(tmp_path / "faint.png", est, title="t", background=_room_map(3000, -2.0)))
+    assert np.array_equal(plain, faint)
+
+
+def test_keyframe_timeline_has_a_row_in_each_agents_colour(tmp_path):
+    from matplotlib import colormaps
+    from matplotlib.colors import to_rgb
+
+    timelines = {
+        0: [(0, 0, "new_submap"), (5, 0, "keyframe"), (12, 0, "keyframe"), (20, 1, "new_submap"), (31, 1, "keyframe")],
+        1: [(0, 0, "new_submap"), (9, 0, "keyframe"), (40, 2, "new_submap"), (44, 2, "keyframe")],  # submap ids skip 1
+    }
+    both = _pixels(keyframe_timeline(tmp_path / "tl.png", timelines, {0: 50, 1: 60}))
+    blue, orange = np.array(to_rgb(colormaps["tab10"](0))), np.array(to_rgb(colormaps["tab10"](1)))
+    assert _has_colour(both, blue) and _has_colour(both, orange)
+    assert _has_colour(both, 0.55 * blue) and _has_colour(both, 0.55 * orange)  # the second submap of each agent
+    only_0 = _pixels(keyframe_timeline(tmp_path / "tl0.png", {0: timelines[0]}))  # frames default: last keyframe + 1
+    assert _has_colour(only_0, blue) and not _has_colour(only_0, orange)
+    # An agent without keyframes still gets its row; no agents at all is an error, not an empty picture.
+    assert keyframe_timeline(tmp_path / "empty_row.png", {0: [], 1: timelines[1]}).read_bytes()[:8] == PNG
+    with pytest.raises(ValueError):
+        keyframe_timeline(tmp_path / "none.png", {})
+    assert not (tmp_path / "none.png").exists()
+
+
+def test_report_captions_every_plot(tmp_path):
+    m = copy.deepcopy(METRICS)
+    m["plots"] = [f"plots/{stem}.png" for stem in ("trajectories_topview", "keyframe_timeline", "render_vs_gt", "bytes_per_agent")]
+    lines = write_report(m, tmp_path).read_text().splitlines()
+    for stem in ("trajectories_topview", "keyframe_timeline", "render_vs_gt", "bytes_per_agent"):
+        i = lines.index(f"![{stem}](plots/{stem}.png)")
+        assert lines[i + 2] == PLOT_CAPTIONS[stem]
+
+
+def test_write_plots_reads_the_run_folder(tmp_path):
+    """run_eval's plot step on a tiny run folder: the map background from map.ply, the timeline
+    from agent_<i>/keyframes.json; a malformed keyframes.json leaves a note, not a failure."""
+    import json
+
+    from cokoslam.evaluation.run_eval import _write_plots
+    from cokoslam.gaussians.ply import write_ply
+
+    room = _room_map(500, 4.0)
+    n = len(room.means)
+    write_ply(tmp_path / "map.ply", room.means, np.tile([1.0, 0, 0, 0], (n, 1)), np.full((n, 3), -4.0), np.full(n, 4.0),
+              (room.rgb - 0.5) / 0.28209479)
+    (tmp_path / "agent_0").mkdir()
+    (tmp_path / "agent_0" / "keyframes.json").write_text(json.dumps(
+        [{"frame": 0, "submap": 0, "decision": "new_submap"}, {"frame": 4, "submap": 0, "decision": "keyframe"}]))
+    (tmp_path / "agent_1").mkdir()
+    (tmp_path / "agent_1" / "keyframes.json").write_text(json.dumps([{"frame": 0}]))
+    metrics = {"dataset": "toy", "merge": {"reference_agent": 0}, "agents": {"0": {"frames": 10}, "1": {"frames": 10}}, "notes": []}
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 0, 3] = np.linspace(0, 1, 5)
+    written = _write_plots(tmp_path, metrics, {0: (np.arange(5), poses)}, {}, {}, [], {})
+    assert written == ["plots/trajectories_topview.png", "plots/keyframe_timeline.png"]
+    assert len(metrics["notes"]) == 1 and "agent_1/keyframes.json" in metrics["notes"][0]
+    assert _has_colour(_pixels(tmp_path / "plots" / "keyframe_timeline.png"), (0.12156863, 0.46666667, 0.70588235))  # tab10 blue

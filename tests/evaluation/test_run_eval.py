@@ -180,7 +180,10 @@ def test_metrics_json_has_every_design_key_with_the_right_types(gt_run):
     train = m["render"]["train"]
     for key in ("psnr", "ssim", "ms_ssim", "depth_l1_cm"):
         assert isinstance(train[key], float), key
-    assert train["lpips"] is None and m["render"]["novel"] is None
+    assert isinstance(train["lpips"], float) and 0.0 < train["lpips"] < 1.0
+    novel = m["render"]["novel"]  # the 15 non-keyframe frames of each agent, held out of the map
+    assert novel["held_out_frames"] == 30 and novel["views"] == 30 and set(novel["per_agent"]) == {"0", "1"}
+    assert all(isinstance(novel[key], float) for key in ("psnr", "ssim", "ms_ssim", "lpips", "depth_l1_cm"))
     assert train["views"] == 10 and train["view_stride"] == 1
     assert isinstance(m["timing_s"]["total"], float) and m["timing_s"]["total"] == 15.0
 
@@ -255,7 +258,7 @@ def test_missing_server_json_is_one_clear_error(scene, tmp_path):
 
 def test_plots_and_report_are_written(gt_run):
     run, m = gt_run
-    assert sorted(m["plots"]) == ["plots/bytes_per_agent.png", "plots/render_vs_gt.png", "plots/trajectories_topview.png"]
+    assert sorted(m["plots"]) == ["plots/bytes_per_agent.png", "plots/keyframe_timeline.png", "plots/render_vs_gt.png", "plots/trajectories_topview.png"]
     for p in m["plots"]:
         data = (run / p).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000
@@ -307,3 +310,16 @@ def test_total_time_is_the_wall_time_when_the_launcher_measured_it():
     t = _timing({"timing_s": {"total": 4.0}}, agents, 1.0)
     assert t["total"] == 12.0 and t["total_source"] == "longest process"
     assert _timing({}, {}, 0.0)["total"] == 0.0
+
+
+def test_novel_views_are_the_held_out_frames_at_their_poses_in_the_merged_frame(scene, gt_run):
+    from cokoslam.evaluation.run_eval import _merged_keyframes, _novel_views
+
+    run, _ = gt_run
+    _, ds = scene
+    notes: list[str] = []
+    views = _novel_views(run, _merged_keyframes(run, [0, 1], ds, notes), ds, notes)
+    assert not notes and len(views) == 30
+    for v in views:
+        assert v.frame not in KEYFRAMES
+        np.testing.assert_allclose(v.T_wc, ds.relative_gt(0, v.agent) @ ds.agents[v.agent].gt_poses[v.frame], atol=1e-5)

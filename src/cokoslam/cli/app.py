@@ -66,10 +66,11 @@ def _parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _load(config: str, dataset: Optional[Path], set_: Optional[list[str]]):
+def _load(config: str, dataset: Optional[Path], set_: Optional[list[str]], preset: Optional[str] = None):
     from cokoslam.config import load_config
+    from cokoslam.config.presets import preset_overrides
 
-    overrides = list(set_ or [])
+    overrides = preset_overrides(preset) + list(set_ or [])
     if dataset is not None:
         overrides.append(f"dataset.path={dataset}")
     return load_config(config, overrides)
@@ -82,6 +83,7 @@ def run(
     out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/<config>-<time>).")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
     agents_only: Annotated[bool, typer.Option("--agents-only", help="No server: run the agents one after another in this process and evaluate each alone.")] = False,
+    preset: Annotated[Optional[str], typer.Option(help="Apply a named set of overrides before --set (magic: the MAGiC-SLAM-like baseline).")] = None,
 ) -> None:
     """A whole multi-agent run on this machine: a server and one process per agent over Zenoh on
     loopback, then the evaluation (metrics.json, report.md, plots/).
@@ -90,8 +92,8 @@ def run(
     """
     import time
 
-    cfg = _load(config, dataset, set_)
-    out = out or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    cfg = _load(config, dataset, set_, preset)
+    out = out or Path("runs") / f"{cfg.name}{'-' + preset if preset else ''}-{time.strftime('%Y%m%d-%H%M%S')}"
     if agents_only:
         _run_agents_only(cfg, out)
         return
@@ -125,6 +127,7 @@ def demo(
     out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/demo-<agents>a).")] = None,
     frames: Annotated[int, typer.Option(min=20, help="Frames per agent in the synthetic scene.")] = 300,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
+    preset: Annotated[Optional[str], typer.Option(help="Apply a named set of overrides before --set (magic: the MAGiC-SLAM-like baseline).")] = None,
 ) -> None:
     """The embedded default: make (or reuse) a synthetic multi-agent scene, run a server and one
     process per agent over Zenoh on loopback, merge, evaluate, print the tables, write the report.
@@ -133,7 +136,10 @@ def demo(
     """
     from cokoslam.launch import run_demo
 
-    run_demo(agents=agents, frames=frames, out=out or Path("runs") / f"demo-{agents}a", overrides=list(set_ or []))
+    from cokoslam.config.presets import preset_overrides
+
+    default_out = Path("runs") / f"demo-{agents}a{'-' + preset if preset else ''}"
+    run_demo(agents=agents, frames=frames, out=out or default_out, overrides=preset_overrides(preset) + list(set_ or []))
 
 
 @app.command()
@@ -146,15 +152,17 @@ def server(
     expect: Annotated[Optional[int], typer.Option(min=1, help="Merge only once this many agents are done (default: every agent seen).")] = None,
     run_id: Annotated[Optional[str], typer.Option(help="Accept only this run id (default: any).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars (for log files).")] = False,
+    zenoh_config: Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config merged under ours (TLS, auth, access control; docs/deployment.md).")] = None,
 ) -> None:
     """The server alone: store and register submaps as they arrive, merge when every agent is done.
+    Signed messages: set transport.hmac_secret_file or COKO_HMAC_SECRET (docs/deployment.md).
 
     Example: coko server --listen tcp/0.0.0.0:7447 --out runs/field --expect 2
     """
     from cokoslam.server.node import run_server
 
     cfg = _load(config, None, set_)
-    summary = run_server(cfg, listen, out, resume=resume, expect=expect, run_id=run_id, progress=not quiet)
+    summary = run_server(cfg, listen, out, resume=resume, expect=expect, run_id=run_id, progress=not quiet, zenoh_config=zenoh_config)
     typer.echo(f"merged agents {summary['merged_agents']}, unmerged {summary['unmerged_agents']}, "
                f"loops {summary['loops_accepted']}/{summary['loops_proposed']}; map: {out / 'map.ply'}")
 
@@ -169,8 +177,11 @@ def agent(
     run_id: Annotated[str, typer.Option(help="Run id shared with the server.")] = "coko",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar (for log files).")] = False,
+    zenoh_config: Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config merged under ours (TLS, auth; docs/deployment.md).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/agent_<id>/checkpoint.json after a crash (re-sends unacknowledged submaps; redoes the work since the last finished submap).")] = False,
 ) -> None:
     """One agent alone (on a robot): track, map, and stream compact submaps to the server.
+    Signed messages: set transport.hmac_secret_file or COKO_HMAC_SECRET (docs/deployment.md).
 
     Example: coko agent --connect tcp/192.168.1.10:7447 --config synthetic --dataset scene --agent 1
     """
@@ -181,9 +192,32 @@ def agent(
     ds = load_configured_dataset(cfg)
     if agent_id not in ds.agents:
         raise ValueError(f"agent {agent_id} is not in {cfg.dataset.path} (it has {sorted(ds.agents)})")
-    result = run_agent_node(cfg, ds.agents[agent_id], agent_id, connect, out, run_id, progress=not quiet)
+    result = run_agent_node(cfg, ds.agents[agent_id], agent_id, connect, out, run_id, progress=not quiet, zenoh_config=zenoh_config,
+                            resume=resume)
     typer.echo(f"agent {agent_id}: {result.frames} frames, {result.keyframes} keyframes, {result.submaps} submaps, "
                f"{result.bytes_sent / 1e6:.2f} MB of submaps, {result.seconds:.0f} s")
+
+
+@app.command()
+def ablation(
+    config: Annotated[str, typer.Argument(help="Shipped config name (e.g. synthetic) or YAML path.")],
+    dataset: Annotated[Path, typer.Option(help="Dataset folder.")],
+    out: Annotated[Path, typer.Option(help="Folder for the cells' runs, ablation.json and ablation.md.")],
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE for every cell (repeatable).")] = None,
+    modes: Annotated[str, typer.Option(help="Transmission modes, comma-separated.")] = "pcd,rd,cd",
+    report_only: Annotated[bool, typer.Option("--report-only", help="Only re-make the tables from the cells already run.")] = False,
+    cells: Annotated[Optional[str], typer.Option(help="Run only these cells, in this order (e.g. pcd-noK-noC,rd-K-C); the table shows every cell with results.")] = None,
+) -> None:
+    """The paper's ablation grid {pcd, rd, cd} x keyframing x compaction: one whole run per cell
+    (cells already run are read back), then one table of MB per agent with PSNR per cell.
+
+    Example: coko ablation synthetic --dataset out/demo_scene --out runs/ablation --set dataset.stride=2
+    """
+    from cokoslam.evaluation.ablation import run_ablation
+
+    overrides = list(set_ or []) + [f"dataset.path={dataset}"]
+    run_ablation(config, overrides, out, modes=tuple(m.strip() for m in modes.split(",") if m.strip()), report_only=report_only,
+                 cells=[c.strip() for c in cells.split(",") if c.strip()] if cells else None)
 
 
 @app.command("eval")
@@ -200,6 +234,37 @@ def eval_(
 
     metrics = evaluate_run(run_dir, dataset)
     typer.echo(format_table(metrics))
+
+
+@app.command()
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="A finished run folder (with map.ply).")],
+    format_: Annotated[str, typer.Option("--format", help="ply (Inria 3DGS layout) or splat (antimatter15 WebGL viewer).")] = "ply",
+    out: Annotated[Optional[Path], typer.Option(help="Output file (default RUN_DIR/export/map.<format>).")] = None,
+) -> None:
+    """Export the merged map for 3DGS viewers.
+
+    Example: coko export runs/demo-2a --format splat --out demo.splat
+    """
+    from cokoslam.export import export_map
+
+    path = export_map(run_dir, format_, out)
+    typer.echo(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+
+
+@app.command()
+def view(
+    run_dir: Annotated[Path, typer.Argument(help="A finished run folder (with map.ply).")],
+    port: Annotated[int, typer.Option(min=1, max=65535, help="Port to serve on.")] = 8080,
+    host: Annotated[str, typer.Option(help="Address to listen on (0.0.0.0 to reach it from other machines).")] = "127.0.0.1",
+) -> None:
+    """Show the merged map and the agents' keyframe trajectories in the browser (needs the [view] extra).
+
+    Example: coko view runs/demo-2a --port 8080, then open http://127.0.0.1:8080
+    """
+    from cokoslam.viewer import serve_run
+
+    serve_run(run_dir, host=host, port=port)
 
 
 @app.command()

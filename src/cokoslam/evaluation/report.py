@@ -10,6 +10,17 @@ from pathlib import Path
 from typing import Any
 
 
+# One line under each plot in report.md, by file stem (plots written by run_eval._write_plots).
+PLOT_CAPTIONS = {
+    "trajectories_topview": "Top view of the merged keyframe trajectories (solid) and ground truth (dashed) over the merged "
+                            "map's Gaussians; grey lines join the submaps of accepted loops.",
+    "keyframe_timeline": "Keyframes of each agent over its frames: the shade changes with each submap, a tall tick starts a "
+                         "new submap.",
+    "render_vs_gt": "The merged map rendered at a few merged keyframes beside the dataset's RGB and depth of the same frame.",
+    "bytes_per_agent": "MB each agent sent, stacked by message kind.",
+}
+
+
 def _num(value: Any, digits: int = 2) -> str:
     if value is None:
         return "-"
@@ -55,7 +66,7 @@ def render_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
             label = f"agents' submaps (train, agents {', '.join(str(a) for a in r['agents'])})"
         views = r.get("views")
         if r.get("view_stride", 1) > 1:
-            views = f"{views} of {r.get('keyframes')} (1 in {r['view_stride']})"
+            views = f"{views} of {r.get('keyframes', r.get('held_out_frames'))} (1 in {r['view_stride']})"
         rows.append([label, _num(r.get("psnr")), _num(r.get("ssim"), 3), _num(r.get("ms_ssim"), 3), _num(r.get("lpips"), 3),
                      _num(r.get("depth_l1_cm")), _num(views)])
     return headers, rows
@@ -143,7 +154,9 @@ def write_report(metrics: dict, run_dir: Path) -> Path:
     md += [f"- agent {a}: {_num(t, 1)} s" for a, t in sorted((timing.get("agents") or {}).items(), key=lambda kv: int(kv[0]))]
     md += [f"- evaluation: {_num(timing.get('evaluation'), 1)} s", ""]
     if metrics.get("plots"):
-        md += ["## Plots", ""] + [f"![{Path(p).stem}]({p})" for p in metrics["plots"]] + [""]
+        md += ["## Plots", ""]
+        for p in metrics["plots"]:
+            md += [f"![{Path(p).stem}]({p})", "", PLOT_CAPTIONS.get(Path(p).stem, f"[{p}]({p})"), ""]
     if metrics.get("notes"):
         md += ["## Notes", ""] + [f"- {n}" for n in metrics["notes"]] + [""]
     path = run_dir / "report.md"

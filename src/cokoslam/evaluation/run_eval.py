@@ -14,8 +14,12 @@ RUN/plots/*.png and RUN/report.md. Metric definitions:
 - render.train: map.ply rendered at merged keyframe poses (trajectories/*.tum), against the
   dataset's RGB and depth of that frame at the run's resize: mean over views of PSNR (dB), SSIM,
   MS-SSIM (`image.ms_ssim`, as many scales as fit) and depth L1 (cm, valid GT pixels, rendered
-  expected depth). At most `max_views` views: every k-th keyframe (k in the json). LPIPS is null:
-  no LPIPS weights are loaded here, and it is never faked. render.novel is null (not evaluated).
+  expected depth). At most `max_views` views: every k-th keyframe (k in the json). LPIPS-AlexNet
+  (`evaluation.lpips`) when its weights are installed, else null with the reason in
+  render.lpips_note; it is never faked.
+- render.novel: the same metrics at held-out frames: every frame of a merged agent that is not a
+  keyframe (never mapped), at its tracked pose moved into the merged frame by its submap's
+  correction (`_novel_views`); every k-th of them, at most `max_views`.
 - render.agents_submaps: the baseline the merged map is compared to: each agent's own submaps
   (store/agent_<id>/*.coko) rendered at their own keyframes with the agent's own poses.
 """
@@ -42,6 +46,7 @@ from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets import MultiAgentDataset, RGBDDataset, load_dataset
 from cokoslam.errors import CokoError
 from cokoslam.evaluation.image import depth_l1_cm, ms_ssim, ms_ssim_scales, psnr, ssim
+from cokoslam.evaluation.lpips import lpips_alex, lpips_status
 from cokoslam.evaluation.plots import RenderSample
 from cokoslam.evaluation.report import write_report
 from cokoslam.evaluation.trajectory import ate
@@ -211,7 +216,7 @@ def _model_tensors(raw: dict[str, np.ndarray]) -> GaussianModel:
 
 @torch.no_grad()
 def _render_view(model: GaussianModel, seq: RGBDDataset, view: View, cfg: RenderConfig) -> tuple[dict[str, float], RenderSample]:
-    """Render one view and score it against the dataset frame (PSNR, SSIM, MS-SSIM, depth L1)."""
+    """Render one view and score it against the dataset frame (PSNR, SSIM, MS-SSIM, LPIPS, depth L1)."""
     frame = seq[view.frame]
     viewmat = torch.as_tensor(invert(view.T_wc), dtype=torch.float32)
     out = render_gaussians(model.means, model.quats, model.scales, model.opacities, model.colors, seq.intrinsics, viewmat, cfg)
@@ -223,6 +228,7 @@ def _render_view(model: GaussianModel, seq: RGBDDataset, view: View, cfg: Render
         "ssim": float(ssim(rgb, gt)),
         "ms_ssim": float(ms_ssim(rgb, gt)),
         "depth_l1_cm": depth_l1_cm(out.depth, gt_depth),
+        "lpips": lpips_alex(rgb, gt) if lpips_status()[0] else math.nan,  # nan: no weights, summarised as null
     }
     sample = RenderSample(
         title=f"agent {view.agent} frame {view.frame}", render_rgb=rgb.numpy(), gt_rgb=gt.numpy(),
@@ -234,7 +240,7 @@ def _render_view(model: GaussianModel, seq: RGBDDataset, view: View, cfg: Render
 def _summarise(scores: list[dict[str, float]]) -> dict[str, float | None]:
     keys = ("psnr", "ssim", "ms_ssim", "depth_l1_cm")
     summary: dict[str, float | None] = {k: _mean([s[k] for s in scores]) for k in keys}
-    summary["lpips"] = None
+    summary["lpips"] = _mean([s["lpips"] for s in scores])
     return summary
 
 
@@ -310,7 +316,8 @@ def _load_run_dataset(cfg: CokoConfig, dataset_path: Path | None, run_dir: Path)
         raise RunFolderError(f"{run_dir / 'config.yaml'}: dataset.path is not set; pass the dataset path (--dataset)")
     kwargs = {} if cfg.dataset.depth_scale is None else {"depth_scale": cfg.dataset.depth_scale}
     return load_dataset(cfg.dataset.kind, Path(path), resize=cfg.dataset.resize, stride=cfg.dataset.stride,
-                        frame_limit=cfg.dataset.frame_limit, **kwargs)
+                        frame_limit=cfg.dataset.frame_limit, split_agents=cfg.dataset.split_agents,
+                        split_overlap=cfg.dataset.split_overlap, **kwargs)
 
 
 def _bytes_by_kind(report: dict | None) -> dict[str, int]:
@@ -368,6 +375,33 @@ def _merged_keyframes(run_dir: Path, merged: list[int], ds: MultiAgentDataset, n
             notes.append(f"agent {agent}: {int((~ok).sum())} keyframes outside the dataset (ignored)")
         out[agent] = (frames[ok], poses[ok])
     return out
+
+
+def _novel_views(run_dir: Path, keyframes_merged: dict[int, tuple[np.ndarray, np.ndarray]], ds: MultiAgentDataset,
+                 notes: list[str]) -> list[View]:
+    """Held-out views: every frame of a merged agent that is not a keyframe (never mapped), at its
+    tracked pose (agent_<id>/trajectory.tum) moved into the merged frame by the correction of the
+    submap it was tracked in (that of the keyframe before it: C = T_merged_kf inv(T_agent_kf))."""
+    views = []
+    for agent, (kf_frames, kf_poses) in keyframes_merged.items():
+        path = run_dir / f"agent_{agent}" / "trajectory.tum"
+        if not path.is_file() or agent not in ds.agents or len(kf_frames) == 0:
+            notes.append(f"agent {agent}: no {path.relative_to(run_dir)}: no novel views")
+            continue
+        ts, poses = read_tum(path)
+        tracked = {int(i): T for i, T in zip(frame_indices(ts, ds.agents[agent]), poses) if i >= 0}
+        order = np.argsort(kf_frames)
+        kf, kf_merged = kf_frames[order], kf_poses[order]
+        keyframe_set = set(kf.tolist())
+        for frame, T_agent in sorted(tracked.items()):
+            if frame in keyframe_set or frame < kf[0]:
+                continue
+            k = int(np.searchsorted(kf, frame, side="right")) - 1
+            if int(kf[k]) not in tracked:
+                continue
+            correction = kf_merged[k] @ invert(tracked[int(kf[k])])
+            views.append(View(agent, frame, correction @ T_agent))
+    return views
 
 
 def _keyframe_ate(
@@ -559,25 +593,32 @@ def evaluate_run(
     # ---- rendering ---------------------------------------------------------------------------
     views = [View(a, int(f), T) for a, (frames, poses) in keyframes_merged.items() for f, T in zip(frames, poses)]
     map_path = run_dir / "map.ply"
+    map_raw = read_gaussian_ply(map_path) if map_path.is_file() else None  # read once: train, novel, plots
     samples: list[RenderSample] = []
     train = None
-    if not map_path.is_file():
+    if map_raw is None:
         notes.append("no map.ply: render.train not evaluated")
     elif not views:
         notes.append("no merged keyframes (trajectories/*.tum): render.train not evaluated")
     else:
-        train, samples = render_merged_map(read_gaussian_ply(map_path), views, ds, render_cfg, max_views, progress)
+        train, samples = render_merged_map(map_raw, views, ds, render_cfg, max_views, progress)
         if train["view_stride"] > 1:
             notes.append(f"render.train: {train['views']} of {len(views)} merged keyframes (1 in {train['view_stride']})")
+    novel = None
+    novel_views = _novel_views(run_dir, keyframes_merged, ds, notes) if map_raw is not None else []
+    if novel_views:
+        novel, _ = render_merged_map(map_raw, novel_views, ds, render_cfg, max_views, progress)
+        novel["held_out_frames"] = novel.pop("keyframes")
     baseline = render_agent_submaps({a: m for a, m in messages.items() if m and a in ds.agents}, ds, render_cfg, max_views, progress,
                                     headline_agents=merged)
     first = next(iter(ds.agents.values()))
     render = {
         "train": train,
-        "novel": None,
+        "novel": novel,
         "agents_submaps": baseline,
         "ms_ssim_scales": ms_ssim_scales(first.intrinsics.height, first.intrinsics.width),
-        "lpips_note": "LPIPS not computed (no LPIPS weights loaded by the evaluation); reported as null",
+        "lpips_note": (f"LPIPS-AlexNet v0.1, weights from {lpips_status()[1]}" if lpips_status()[0]
+                       else f"LPIPS not computed ({lpips_status()[1]}); reported as null"),
     }
 
     metrics = {
@@ -598,7 +639,7 @@ def evaluate_run(
         "plots": [],
     }
     if plots:
-        metrics["plots"] = _write_plots(run_dir, metrics, keyframes_merged, gt_keyframes, server, samples, bytes_kind)
+        metrics["plots"] = _write_plots(run_dir, metrics, keyframes_merged, gt_keyframes, server, samples, bytes_kind, map_raw)
     metrics["timing_s"]["evaluation"] = round(time.perf_counter() - t0, 3)
     metrics = _json_safe(metrics)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
@@ -627,7 +668,7 @@ def _loop_edges(server: dict) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def _write_plots(
     run_dir: Path, metrics: dict, keyframes: dict[int, tuple[np.ndarray, np.ndarray]], gt: dict[int, np.ndarray],
-    server: dict, samples: list[RenderSample], bytes_kind: dict[int, dict[str, int]],
+    server: dict, samples: list[RenderSample], bytes_kind: dict[int, dict[str, int]], map_raw: dict[str, np.ndarray] | None = None,
 ) -> list[str]:
     from cokoslam.evaluation import plots
 
@@ -635,10 +676,27 @@ def _write_plots(
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     if keyframes:
+        # keyframes are trajectories/*.tum, the server's poses in the merged frame, the frame map.ply is written in.
         estimated = {a: poses[:, :3, 3] for a, (_, poses) in keyframes.items()}
         truth = {a: T[:, :3, 3] for a, T in gt.items()}
-        title = f"{metrics['dataset']}: merged keyframes (solid) and ground truth (dashed), frame of agent {metrics['merge']['reference_agent']}"
-        written.append(plots.trajectories_topview(folder / "trajectories_topview.png", estimated, truth, _loop_edges(server), title))
+        background = plots.MapPoints.from_raw(map_raw) if map_raw is not None else None
+        title = (f"{metrics['dataset']}: merged keyframes (solid) and ground truth (dashed)\nframe of agent "
+                 f"{metrics['merge']['reference_agent']}" + (", over the merged map (top view)" if background is not None else ""))
+        written.append(plots.trajectories_topview(folder / "trajectories_topview.png", estimated, truth, _loop_edges(server), title,
+                                                  background=background))
+    timelines = {}
+    for key in metrics["agents"]:
+        path = run_dir / f"agent_{key}" / "keyframes.json"
+        rows = _read_json(path, required=False)
+        if not isinstance(rows, list):
+            continue
+        try:
+            timelines[int(key)] = [(int(r["frame"]), int(r["submap"]), str(r["decision"])) for r in rows]
+        except (KeyError, TypeError, ValueError):  # a plot is not worth failing the evaluation over
+            metrics["notes"].append(f"{path.relative_to(run_dir)}: entries without frame/submap/decision, agent left out of the timeline")
+    if timelines:
+        frames = {int(k): int(a["frames"]) for k, a in metrics["agents"].items()}
+        written.append(plots.keyframe_timeline(folder / "keyframe_timeline.png", timelines, frames))
     if samples:
         written.append(plots.render_vs_gt(folder / "render_vs_gt.png", samples))
     if any(bytes_kind.values()):

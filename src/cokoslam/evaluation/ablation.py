@@ -1,0 +1,134 @@
+"""The paper's ablation grid (DESIGN §10): {pcd, rd, cd} x keyframing {on, off} x compaction {on, off}.
+
+Each cell is a whole run (server and agent processes over Zenoh, then the evaluation) in
+OUT/<cell>/, with "keyframing off" meaning MAGiC-SLAM's rule (every 5th frame, a new submap every
+50). A cell whose metrics.json already exists is read back, not recomputed, so an interrupted
+ablation resumes and the tables can be re-made from saved results (`coko ablation ... --report-only`).
+Writes OUT/ablation.json (a list of cells, §10) and OUT/ablation.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from cokoslam.fileio import write_atomic
+
+log = logging.getLogger(__name__)
+
+MODES = ("pcd", "rd", "cd")
+
+
+@dataclass(frozen=True)
+class Cell:
+    mode: str
+    keyframing: bool
+    compaction: bool
+
+    @property
+    def name(self) -> str:
+        return f"{self.mode}-{'K' if self.keyframing else 'noK'}-{'C' if self.compaction else 'noC'}"
+
+    def overrides(self) -> list[str]:
+        keyframing = ["keyframing.mode=feature"] if self.keyframing else ["keyframing.mode=every_n", "keyframing.every_n=5",
+                                                                           "keyframing.new_submap_every=50"]
+        return [f"agent.transmission={self.mode}", *keyframing, f"compaction.enabled={str(self.compaction).lower()}"]
+
+
+def grid(modes: tuple[str, ...] = MODES) -> list[Cell]:
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise ValueError(f"unknown transmission mode(s) {bad} (known: {', '.join(MODES)})")
+    return [Cell(m, k, c) for m in modes for k in (True, False) for c in (True, False)]
+
+
+def cell_record(cell: Cell, metrics: dict) -> dict:
+    """One row of ablation.json (DESIGN §10) from a cell's metrics.json."""
+    agents = metrics["agents"]
+    return {
+        "mode": cell.mode,
+        "keyframing": cell.keyframing,
+        "compaction": cell.compaction,
+        "bytes_per_agent": {a: int(v["bytes_sent"]) for a, v in agents.items()},
+        "keyframes_per_agent": {a: int(v["keyframes"]) for a, v in agents.items()},
+        "gaussians_per_agent": {a: int(v["gaussians_sent"]) for a, v in agents.items()},
+        # Submap messages alone: heartbeats (1 Hz) grow with wall time, not with the map.
+        "submap_bytes_per_agent": {a: int((v.get("bytes_by_kind") or {}).get("submap", v["bytes_sent"])) for a, v in agents.items()},
+        "psnr": metrics["render"]["train"]["psnr"],
+        "merged": sorted(int(a) for a in agents) == sorted(metrics["merge"]["merged_agents"]),
+        "run": cell.name,
+    }
+
+
+def select_cells(cells: list[Cell], names: list[str] | None) -> list[Cell]:
+    """The cells named (e.g. "rd-K-C"), in the order given; all of them for None."""
+    if not names:
+        return cells
+    by_name = {c.name: c for c in cells}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise ValueError(f"unknown ablation cell(s) {unknown} (cells: {', '.join(by_name)})")
+    return [by_name[n] for n in names]
+
+
+def run_ablation(cfg_source: str, overrides: list[str], out: Path, modes: tuple[str, ...] = MODES, report_only: bool = False,
+                 progress: bool = True, cells: list[str] | None = None) -> list[dict]:
+    """Run (or read back) the cells of the grid (`cells`: a subset by name, run in that order), then
+    write ablation.json and ablation.md over every cell of the grid that has results."""
+    from cokoslam.config import load_config
+
+    out.mkdir(parents=True, exist_ok=True)
+    todo = select_cells(grid(modes), cells)
+    for i, cell in enumerate(todo):
+        if report_only or (out / cell.name / "metrics.json").is_file():
+            continue
+        from cokoslam.launch import run_and_evaluate
+
+        print(f"[{i + 1}/{len(todo)}] {cell.name}")
+        cfg = load_config(cfg_source, [*overrides, *cell.overrides()])
+        run_and_evaluate(cfg, out / cell.name, progress=progress)
+    records = []
+    for cell in grid(modes):
+        metrics_path = out / cell.name / "metrics.json"
+        if not metrics_path.is_file():
+            log.warning("cell %s: no %s (not run); left out of the table", cell.name, metrics_path)
+            continue
+        records.append(cell_record(cell, json.loads(metrics_path.read_text())))
+    write_atomic(out / "ablation.json", json.dumps(records, indent=1).encode())
+    write_atomic(out / "ablation.md", format_ablation(records).encode())
+    print(format_ablation(records))
+    return records
+
+
+def _total_mb(rec: dict, key: str = "bytes_per_agent") -> float:
+    return sum(rec.get(key, rec["bytes_per_agent"]).values()) / 1e6
+
+
+def format_ablation(records: list[dict]) -> str:
+    """The paper's ablation table: MB per agent for every cell, plus keyframes, PSNR and whether it merged.
+
+    The ratio column is against pcd without keyframing or compaction (the MAGiC-SLAM-like cell)."""
+    if not records:
+        return "# Ablation\n\n(no cells have results yet)\n"
+    agents = sorted({a for r in records for a in r["bytes_per_agent"]}, key=int)
+    base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
+    head = ["mode", "keyframing", "compaction", *[f"MB agent {a}" for a in agents], "MB total", "vs pcd -K -C",
+            "MB submaps", "submaps vs pcd -K -C", *[f"KF agent {a}" for a in agents], "PSNR [dB]", "merged"]
+    lines = ["# Ablation: bytes per agent by transmission mode, keyframing and compaction", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in records:
+        ratio = f"{_total_mb(r) / _total_mb(base):.1%}" if base is not None and _total_mb(base) > 0 else "-"
+        sub = "submap_bytes_per_agent"
+        sub_ratio = f"{_total_mb(r, sub) / _total_mb(base, sub):.1%}" if base is not None and _total_mb(base, sub) > 0 else "-"
+        psnr = "-" if r["psnr"] is None else f"{r['psnr']:.2f}"
+        row = [r["mode"], "on" if r["keyframing"] else "off (every 5th)", "on" if r["compaction"] else "off",
+               *[f"{r['bytes_per_agent'].get(a, 0) / 1e6:.2f}" for a in agents], f"{_total_mb(r):.2f}", ratio,
+               f"{_total_mb(r, sub):.2f}", sub_ratio,
+               *[str(r["keyframes_per_agent"].get(a, "-")) for a in agents], psnr, "yes" if r["merged"] else "no"]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "MB = payload + framing of every message an agent sent (submaps, done, heartbeats); MB submaps = the submap "
+              "messages alone (heartbeats, 1 Hz, grow with wall time, not with the map). PSNR: the merged map at the keyframes "
+              "(training views). Each cell's run folder holds its full report.md."]
+    return "\n".join(lines) + "\n"

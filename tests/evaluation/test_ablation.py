@@ -1,0 +1,70 @@
+"""The ablation grid's cells, their overrides, and the tables re-made from saved cell results."""
+
+import json
+
+import pytest
+
+from cokoslam.config import load_config
+from cokoslam.config.presets import PRESETS, preset_overrides
+from cokoslam.errors import ConfigError
+from cokoslam.evaluation.ablation import Cell, format_ablation, grid, run_ablation
+
+
+def test_grid_is_the_papers_twelve_cells_and_their_configs_resolve():
+    cells = grid()
+    assert len(cells) == 12 and len({c.name for c in cells}) == 12
+    for cell in cells:
+        cfg = load_config("synthetic", cell.overrides())
+        assert cfg.agent.transmission == cell.mode
+        assert cfg.compaction.enabled == cell.compaction
+        assert cfg.keyframing.mode == ("feature" if cell.keyframing else "every_n")
+        if not cell.keyframing:
+            assert (cfg.keyframing.every_n, cfg.keyframing.new_submap_every) == (5, 50)
+    with pytest.raises(ValueError, match="unknown transmission mode"):
+        grid(("rd", "mesh"))
+
+
+def _metrics(bytes_sent: dict, keyframes: dict, merged: list, psnr: float) -> dict:
+    return {"agents": {a: {"bytes_sent": b, "keyframes": keyframes[a], "gaussians_sent": b // 56,
+                           "bytes_by_kind": {"submap": b - 100_000, "heartbeat": 100_000}} for a, b in bytes_sent.items()},
+            "merge": {"merged_agents": merged}, "render": {"train": {"psnr": psnr}}}
+
+
+def test_tables_are_remade_from_saved_cells_without_running(tmp_path):
+    saved = {
+        Cell("pcd", False, False): _metrics({"0": 4_000_000, "1": 6_000_000}, {"0": 30, "1": 30}, [0, 1], 34.0),
+        Cell("rd", True, True): _metrics({"0": 300_000, "1": 200_000}, {"0": 20, "1": 15}, [0], 31.5),
+    }
+    for cell, m in saved.items():
+        (tmp_path / cell.name).mkdir()
+        (tmp_path / cell.name / "metrics.json").write_text(json.dumps(m))
+    records = run_ablation("synthetic", [], tmp_path, report_only=True, progress=False)
+    assert [(r["mode"], r["keyframing"], r["compaction"]) for r in records] == [("pcd", False, False), ("rd", True, True)]  # grid order
+    pcd, rd = records
+    assert rd["bytes_per_agent"] == {"0": 300_000, "1": 200_000} and rd["keyframes_per_agent"] == {"0": 20, "1": 15}
+    assert rd["merged"] is False and pcd["merged"] is True and rd["psnr"] == 31.5
+    assert json.loads((tmp_path / "ablation.json").read_text()) == records
+    table = (tmp_path / "ablation.md").read_text()
+    assert "| rd | on | on | 0.30 | 0.20 | 0.50 | 5.0% | 0.30 | 3.1% | 20 | 15 | 31.50 | no |" in table
+    assert "| pcd | off (every 5th) | off | 4.00 | 6.00 | 10.00 | 100.0% | 9.80 | 100.0% |" in table
+    assert format_ablation([]).startswith("# Ablation")
+
+
+def test_magic_preset_is_the_magic_slam_configuration():
+    cfg = load_config("synthetic", preset_overrides("magic"))
+    assert cfg.keyframing.mode == "every_n" and cfg.keyframing.every_n == 5 and cfg.keyframing.new_submap_every == 50
+    assert cfg.agent.transmission == "pcd" and not cfg.compaction.enabled
+    assert cfg.registration.method == "icp_from_odometry" and cfg.pose_graph.robust_kernel == "none"
+    assert preset_overrides(None) == [] and "magic" in PRESETS
+    with pytest.raises(ConfigError, match="unknown preset 'magik'"):
+        preset_overrides("magik")
+
+
+def test_cells_are_selected_by_name_in_the_given_order():
+    from cokoslam.evaluation.ablation import select_cells
+
+    picked = select_cells(grid(), ["rd-K-C", "pcd-noK-noC"])
+    assert [c.name for c in picked] == ["rd-K-C", "pcd-noK-noC"]
+    assert select_cells(grid(), None) == grid()
+    with pytest.raises(ValueError, match="unknown ablation cell"):
+        select_cells(grid(), ["rd-K"])
