@@ -69,6 +69,7 @@ def main() -> int:
     ap.add_argument("--dataset", type=Path, required=True, help="the dataset the agents ran on (ground truth for the metrics)")
     ap.add_argument("--kind", default="replica_multiagent")
     ap.add_argument("--resize", default="160x120", help="frame size the agents mapped at (WxH)")
+    ap.add_argument("--stride", type=int, default=1, help="the run's dataset.stride (keyframe ids count strided frames; the demo uses 2)")
     ap.add_argument("--config", default="synthetic", help="config name or path (server sections are used)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override key=value (repeatable)")
     ap.add_argument("--out", type=Path, default=None, help="server output folder (default: a temporary one)")
@@ -88,7 +89,7 @@ def main() -> int:
 
     cfg = load_config(args.config, args.overrides)
     w, h = (int(x) for x in args.resize.lower().split("x"))
-    ds = load_dataset(args.kind, args.dataset, resize=(w, h))
+    ds = load_dataset(args.kind, args.dataset, resize=(w, h), stride=args.stride)
     t0 = time.perf_counter()
     msgs = [decode(p.read_bytes()) for p in find_submaps(args.runs)]
     msgs.sort(key=lambda m: (m.submap_id, m.agent_id))  # a live run's arrival order, roughly
