@@ -24,29 +24,35 @@ def test_grid_is_the_papers_twelve_cells_and_their_configs_resolve():
         grid(("rd", "mesh"))
 
 
-def _metrics(bytes_sent: dict, keyframes: dict, merged: list, psnr: float) -> dict:
+def _metrics(bytes_sent: dict, keyframes: dict, merged: list, psnr: float, rpe: dict | None = None) -> dict:
     return {"agents": {a: {"bytes_sent": b, "keyframes": keyframes[a], "gaussians_sent": b // 56,
                            "bytes_by_kind": {"submap": b - 100_000, "heartbeat": 100_000}} for a, b in bytes_sent.items()},
-            "merge": {"merged_agents": merged}, "render": {"train": {"psnr": psnr}}}
+            "merge": {"merged_agents": merged, "relative_pose_error": rpe or {}}, "render": {"train": {"psnr": psnr}}}
 
 
 def test_tables_are_remade_from_saved_cells_without_running(tmp_path):
     saved = {
-        Cell("pcd", False, False): _metrics({"0": 4_000_000, "1": 6_000_000}, {"0": 30, "1": 30}, [0, 1], 34.0),
+        Cell("pcd", False, False): _metrics({"0": 4_000_000, "1": 6_000_000}, {"0": 30, "1": 30}, [0, 1], 34.0,
+                                            {"1": {"trans_cm": 1.25, "rot_deg": 0.5}}),
+        Cell("cd", True, True): _metrics({"0": 200_000, "1": 200_000}, {"0": 20, "1": 15}, [0, 1], 23.0,
+                                         {"1": {"trans_cm": 610.0, "rot_deg": 179.0}}),
         Cell("rd", True, True): _metrics({"0": 300_000, "1": 200_000}, {"0": 20, "1": 15}, [0], 31.5),
     }
     for cell, m in saved.items():
         (tmp_path / cell.name).mkdir()
         (tmp_path / cell.name / "metrics.json").write_text(json.dumps(m))
     records = run_ablation("synthetic", [], tmp_path, report_only=True, progress=False)
-    assert [(r["mode"], r["keyframing"], r["compaction"]) for r in records] == [("pcd", False, False), ("rd", True, True)]  # grid order
-    pcd, rd = records
+    assert [(r["mode"], r["keyframing"], r["compaction"]) for r in records] == [
+        ("pcd", False, False), ("rd", True, True), ("cd", True, True)]  # grid order
+    pcd, rd, cd = records
     assert rd["bytes_per_agent"] == {"0": 300_000, "1": 200_000} and rd["keyframes_per_agent"] == {"0": 20, "1": 15}
     assert rd["merged"] is False and pcd["merged"] is True and rd["psnr"] == 31.5
     assert json.loads((tmp_path / "ablation.json").read_text()) == records
     table = (tmp_path / "ablation.md").read_text()
     assert "| rd | on | on | 0.30 | 0.20 | 0.50 | 5.0% | 0.30 | 3.1% | 20 | 15 | 31.50 | no |" in table
     assert "| pcd | off (every 5th) | off | 4.00 | 6.00 | 10.00 | 100.0% | 9.80 | 100.0% |" in table
+    assert pcd["rpe_max"] == {"trans_cm": 1.25, "rot_deg": 0.5} and rd["rpe_max"] is None
+    assert table.count("| yes (1.2 cm, 0.5°) |") == 1 and "| wrongly (610.0 cm, 179.0°) |" in table
     assert format_ablation([]).startswith("# Ablation")
 
 

@@ -58,8 +58,27 @@ def cell_record(cell: Cell, metrics: dict) -> dict:
         "submap_bytes_per_agent": {a: int((v.get("bytes_by_kind") or {}).get("submap", v["bytes_sent"])) for a, v in agents.items()},
         "psnr": metrics["render"]["train"]["psnr"],
         "merged": sorted(int(a) for a in agents) == sorted(metrics["merge"]["merged_agents"]),
+        # The worst agent's relative-pose error in the merged frame: "merged" alone cannot tell a right merge from a wrong one.
+        "rpe_max": _worst_rpe(metrics["merge"].get("relative_pose_error") or {}),
         "run": cell.name,
     }
+
+
+def _worst_rpe(rpe: dict) -> dict | None:
+    if not rpe:
+        return None
+    return {"trans_cm": max(v["trans_cm"] for v in rpe.values()), "rot_deg": max(v["rot_deg"] for v in rpe.values())}
+
+
+def _merged_cell(r: dict, max_cm: float = 5.0, max_deg: float = 2.0) -> str:
+    """"yes (RPE)" when every agent merged within the issue's bound (5 cm, 2 degrees), "wrongly (RPE)" beyond it."""
+    if not r["merged"]:
+        return "no"
+    rpe = r.get("rpe_max")
+    if rpe is None:
+        return "yes"
+    ok = rpe["trans_cm"] <= max_cm and rpe["rot_deg"] <= max_deg
+    return f"{'yes' if ok else 'wrongly'} ({rpe['trans_cm']:.1f} cm, {rpe['rot_deg']:.1f}°)"
 
 
 def select_cells(cells: list[Cell], names: list[str] | None) -> list[Cell]:
@@ -126,9 +145,9 @@ def format_ablation(records: list[dict]) -> str:
         row = [r["mode"], "on" if r["keyframing"] else "off (every 5th)", "on" if r["compaction"] else "off",
                *[f"{r['bytes_per_agent'].get(a, 0) / 1e6:.2f}" for a in agents], f"{_total_mb(r):.2f}", ratio,
                f"{_total_mb(r, sub):.2f}", sub_ratio,
-               *[str(r["keyframes_per_agent"].get(a, "-")) for a in agents], psnr, "yes" if r["merged"] else "no"]
+               *[str(r["keyframes_per_agent"].get(a, "-")) for a in agents], psnr, _merged_cell(r)]
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "MB = payload + framing of every message an agent sent (submaps, done, heartbeats); MB submaps = the submap "
               "messages alone (heartbeats, 1 Hz, grow with wall time, not with the map). PSNR: the merged map at the keyframes "
-              "(training views). Each cell's run folder holds its full report.md."]
+              "(training views). merged: every agent in one map; in brackets the worst relative-pose error against ground truth (\"wrongly\" beyond 5 cm or 2 degrees). Each cell's run folder holds its full report.md."]
     return "\n".join(lines) + "\n"
