@@ -87,3 +87,15 @@ def test_no_overlap_gives_nan():
     T_away = T_i @ np.diag([-1.0, 1.0, -1.0, 1.0])  # turned around
     fraction, n = depth_reprojection_agreement(d_i, d_i, K, T_i, T_away)
     assert n == 0 and np.isnan(fraction)
+
+
+def test_transform_points_matches_the_homogeneous_product_and_inverts():
+    from cokoslam.geometry.se3 import transform_points
+
+    rng = np.random.default_rng(3)
+    T = look_at(rng.normal(size=3), rng.normal(size=3) + 5.0)
+    pts = rng.normal(size=(50, 3))
+    homogeneous = (T @ np.c_[pts, np.ones(50)].T).T[:, :3]
+    np.testing.assert_allclose(transform_points(pts, T), homogeneous, atol=1e-12)
+    np.testing.assert_allclose(transform_points(transform_points(pts, T), invert(T)), pts, atol=1e-12)
+    assert transform_points(pts.reshape(5, 10, 3), T).shape == (5, 10, 3)

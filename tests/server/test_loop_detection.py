@@ -25,6 +25,16 @@ def test_percentile_margin_by_hand():
     assert m[1] > 0 and np.isclose(m[1], np.cos(np.radians(10)) - np.cos(np.radians(20)))
 
 
+def test_vectorised_margins_match_the_per_keyframe_definition():
+    rng = np.random.default_rng(7)
+    for k_s, k_t, p in [(2, 1, 50), (5, 3, 30), (9, 12, 80), (17, 4, 50)]:
+        S, T = unit_rows(rng.normal(size=(k_s, 6))), unit_rows(rng.normal(size=(k_t, 6)))
+        plain = [np.percentile([S[k] @ S[j] for j in range(k_s) if j != k], p) for k in range(k_s)]
+        expected = [np.percentile([S[k] @ t for t in T], p) - plain[k] for k in range(k_s)]
+        np.testing.assert_allclose(percentile_margins(S, T, p), expected, atol=1e-12)
+    assert np.isnan(percentile_margins(unit_rows([[1.0, 0.0]]), unit_rows([[0.0, 1.0]]), 50)).all()
+
+
 def test_detects_the_revisit_not_unrelated_places():
     rng = np.random.default_rng(0)
     d = 32

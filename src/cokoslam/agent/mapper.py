@@ -24,7 +24,7 @@ from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.evaluation.image import ssim
 from cokoslam.gaussians.model import GaussianModel, LearningRates
-from cokoslam.geometry.se3 import invert
+from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,7 @@ class Mapper:
         x = (u - self.intr.cx) / self.intr.fx * z
         y = (v - self.intr.cy) / self.intr.fy * z
         cam = np.stack([x, y, z], 1)
-        world = cam @ kf.T_wc[:3, :3].T + kf.T_wc[:3, 3]
+        world = transform_points(cam, kf.T_wc)
         colors = kf.rgb.numpy().reshape(-1, 3)[pixels]
         return world, colors
 

@@ -51,7 +51,7 @@ from cokoslam.evaluation.plots import RenderSample
 from cokoslam.evaluation.report import write_report
 from cokoslam.evaluation.trajectory import ate
 from cokoslam.gaussians.model import GaussianModel
-from cokoslam.geometry.se3 import invert, quat_wxyz_to_rotmat, rotation_angle_deg
+from cokoslam.geometry.se3 import invert, quat_wxyz_to_rotmat, rotation_angle_deg, transform_points
 from cokoslam.rasterizer import RasterSettings
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.transport.wire import WireError, decode
@@ -425,7 +425,7 @@ def _keyframe_ate(
     E, G, owner_arr = np.concatenate(est), np.concatenate(truth), np.asarray(owner)
     aligned = ate(E, G)
     T = aligned.alignment
-    err = np.linalg.norm(E[:, :3, 3] @ T[:3, :3].T + T[:3, 3] - G[:, :3, 3], axis=1)
+    err = np.linalg.norm(transform_points(E[:, :3, 3], T) - G[:, :3, 3], axis=1)
     per_agent = {str(a): float(100.0 * np.sqrt(np.mean(err[owner_arr == a] ** 2))) for a in keyframes if (owner_arr == a).any()}
     result = {
         "rmse_cm": aligned.rmse_cm,

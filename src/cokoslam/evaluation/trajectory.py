@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cokoslam.geometry.se3 import transform_points
+
 
 def align_rigid(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """The rigid transform T (4x4) minimising sum |T est_i - gt_i|^2 over positions [N, 3] (Umeyama, no scale)."""
@@ -50,5 +52,5 @@ def ate(est_poses: np.ndarray, gt_poses: np.ndarray, align: bool = True) -> ATER
         raise ValueError("ATE of an empty trajectory")
     e, g = est_poses[:, :3, 3], gt_poses[:, :3, 3]
     T = align_rigid(e, g) if align else np.eye(4)
-    err = np.linalg.norm((e @ T[:3, :3].T + T[:3, 3]) - g, axis=1)
+    err = np.linalg.norm(transform_points(e, T) - g, axis=1)
     return ATEResult(float(np.sqrt(np.mean(err**2))), float(err.mean()), float(err.max()), len(err), T)

@@ -17,6 +17,11 @@ def invert(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def transform_points(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Points [..., 3] mapped by the rigid transform T [4, 4]: R p + t."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
 def rigidity_error(T: np.ndarray) -> float:
     """How far a 4x4 matrix is from a rigid transform: max of |R^T R - I|, |det R - 1|, |last row - e4|."""
     R = T[:3, :3]

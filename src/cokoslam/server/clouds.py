@@ -33,7 +33,7 @@ import torch
 
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import GaussianModel
-from cokoslam.geometry.se3 import invert
+from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -114,7 +114,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
             depth, rgb = rendered_view(msg, cfg, min_alpha, T_wc, model, normalize_depth)
             p = backproject_valid(depth, msg.intrinsics)
             T_av = inv_anchor @ T_wc  # this view's camera -> anchor camera
-            pts.append(p @ T_av[:3, :3].T + T_av[:3, 3])
+            pts.append(transform_points(p, T_av))
             cols.append(rgb[depth > 0])
         return np.concatenate(pts, 0), np.concatenate(cols, 0)
     if msg.mode == "cd":

@@ -37,13 +37,17 @@ class LoopCandidate:
 
 def percentile_margins(S: np.ndarray, T: np.ndarray, p: float) -> np.ndarray:
     """[K_S] margins s_cross(k) - s_self(k); NaN for every k when S has a single keyframe."""
-    if len(S) < 2:
-        return np.full(len(S), np.nan)
-    self_sim = S @ S.T  # [K_S, K_S]
-    off = ~np.eye(len(S), dtype=bool)
-    s_self = np.array([np.percentile(self_sim[k][off[k]], p) for k in range(len(S))])
-    s_cross = np.percentile(S @ T.T, p, axis=1)
-    return s_cross - s_self
+    return _margins(S @ S.T, S @ T.T, p)
+
+
+def _margins(self_sim: np.ndarray, cross: np.ndarray, p: float) -> np.ndarray:
+    """percentile_margins from S's self-similarities [K_S, K_S] and its cross-similarities [K_S, K_T]."""
+    n = len(self_sim)
+    if n < 2:
+        return np.full(n, np.nan)
+    off = ~np.eye(n, dtype=bool)
+    s_self = np.percentile(self_sim[off].reshape(n, n - 1), p, axis=1)
+    return np.percentile(cross, p, axis=1) - s_self
 
 
 def adjacent(a: SubmapDescriptors, b: SubmapDescriptors) -> bool:
@@ -67,6 +71,7 @@ def detect_loops(
     agent 2 (two views 12 cm apart, cosine 0.996) had a smaller margin than three wrong pairs and
     was cut by max_candidates; a near-duplicate view pair is the better evidence of overlap."""
     out = []
+    new_self = new.features @ new.features.T
     for other in stored:
         if (other.agent_id, other.submap_id) == (new.agent_id, new.submap_id):
             continue
@@ -78,12 +83,13 @@ def detect_loops(
                 out.append(LoopCandidate((new.agent_id, new.submap_id), (other.agent_id, other.submap_id), cos, 1))
             continue
         # Both directions: a submap with a single keyframe has no s_self, the other side may.
-        m1 = percentile_margins(new.features, other.features, percentile)
-        m2 = percentile_margins(other.features, new.features, percentile)
+        cross = new.features @ other.features.T  # computed once, read in both directions
+        m1 = _margins(new_self, cross, percentile)
+        m2 = _margins(other.features @ other.features.T, cross.T, percentile)
         margins = np.concatenate([m1[np.isfinite(m1)], m2[np.isfinite(m2)]])
         votes = int((margins > 0).sum())
         if votes:
-            score = float(margins.max()) if rank == "margin" else float((new.features @ other.features.T).max())
+            score = float(margins.max()) if rank == "margin" else float(cross.max())
             out.append(LoopCandidate((new.agent_id, new.submap_id), (other.agent_id, other.submap_id), score, votes))
     out.sort(key=lambda c: -c.score)
     return out[:max_candidates]

@@ -38,7 +38,8 @@ from tqdm import tqdm
 
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import PARAM_NAMES, sh_to_rgb
-from cokoslam.geometry.se3 import invert, rotmat_to_quat_wxyz
+from cokoslam.geometry.projection import project
+from cokoslam.geometry.se3 import invert, rotmat_to_quat_wxyz, transform_points
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -199,8 +200,7 @@ def refine_targets(
 
 def frustum_subset(means: np.ndarray, max_scale: np.ndarray, view: RefineView, margin: float) -> torch.Tensor:
     """Indices of Gaussians whose centre, widened by 3 sigma + margin, may land in the view's image."""
-    V = view.viewmat.double().numpy()
-    cam = means @ V[:3, :3].T + V[:3, 3]
+    cam = transform_points(means, view.viewmat.double().numpy())
     z = cam[:, 2]
     r = 3.0 * max_scale + margin
     zc = np.maximum(z, 1e-3)
@@ -238,15 +238,12 @@ def carve_free_space(gaussians: dict[str, np.ndarray], source: np.ndarray, inclu
     node_index = {n: i for i, n in enumerate(included)}
     for view in views:
         own = node_index.get(view.node)
-        V = view.viewmat.double().numpy()
-        cam = means @ V[:3, :3].T + V[:3, 3]
-        z = cam[:, 2]
         K = view.intrinsics
+        uv, z = project(transform_points(means, view.viewmat.double().numpy()), K.K)
         in_front = z > 1e-3
-        u = np.full(len(z), -1, dtype=np.int64)
-        v = np.full(len(z), -1, dtype=np.int64)
-        u[in_front] = np.floor(K.fx * cam[in_front, 0] / z[in_front] + K.cx + 0.5).astype(np.int64)
-        v[in_front] = np.floor(K.fy * cam[in_front, 1] / z[in_front] + K.cy + 0.5).astype(np.int64)
+        pix = np.full((len(z), 2), -1, dtype=np.int64)  # nearest pixel centre; -1 = behind the camera
+        pix[in_front] = np.floor(uv[in_front] + 0.5).astype(np.int64)
+        u, v = pix[:, 0], pix[:, 1]
         others = (source > own) if dedupe_later else (source != own)
         inside = in_front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height) & others
         idx = np.flatnonzero(inside)
