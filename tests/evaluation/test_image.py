@@ -23,6 +23,24 @@ def test_ssim_identity_and_degradation_and_gradient():
     assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
 
 
+def test_separable_ssim_equals_the_2d_window_definition_with_gradients():
+    from cokoslam.evaluation.image import _ssim_terms, _ssim_terms_reference
+
+    gen = torch.Generator().manual_seed(1)
+    for shape, window, sigma, dtype in [((1, 3, 37, 53), 11, 1.5, torch.float64), ((2, 1, 12, 9), 7, 1.0, torch.float64),
+                                        ((1, 3, 120, 160), 11, 1.5, torch.float32)]:
+        x = torch.rand(shape, generator=gen, dtype=dtype).requires_grad_(True)
+        y = torch.rand(shape, generator=gen, dtype=dtype)
+        fast, fast_cs = _ssim_terms(x, y, window, sigma)
+        ref, ref_cs = _ssim_terms_reference(x, y, window, sigma)
+        tol = 1e-10 if dtype == torch.float64 else 2e-5
+        torch.testing.assert_close(fast, ref, atol=tol, rtol=0)
+        torch.testing.assert_close(fast_cs, ref_cs, atol=tol, rtol=0)
+        (g_fast,) = torch.autograd.grad(fast.mean(), x)
+        (g_ref,) = torch.autograd.grad(ref.mean(), x)
+        torch.testing.assert_close(g_fast, g_ref, atol=tol * 1e-2 if dtype == torch.float64 else 1e-7, rtol=1e-3)
+
+
 def test_depth_l1_masks_invalid():
     gt = torch.tensor([[1.0, 0.0], [2.0, 0.0]])
     pred = torch.tensor([[1.1, 5.0], [1.9, 5.0]])
