@@ -60,6 +60,7 @@ def test_magic_preset_is_the_magic_slam_configuration():
     cfg = load_config("synthetic", preset_overrides("magic"))
     assert cfg.keyframing.mode == "every_n" and cfg.keyframing.every_n == 5 and cfg.keyframing.new_submap_every == 50
     assert cfg.agent.transmission == "pcd" and not cfg.compaction.enabled
+    assert cfg.server.loop_rule == "nearest" and cfg.server.loop_nearest_min_cos == 0.825
     assert cfg.registration.method == "icp_from_odometry" and cfg.pose_graph.robust_kernel == "none"
     assert preset_overrides(None) == [] and "magic" in PRESETS
     with pytest.raises(ConfigError, match="unknown preset 'magik'"):
