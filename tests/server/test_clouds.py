@@ -85,16 +85,20 @@ def test_alpha_mask_drops_uncovered_pixels(seq):
     assert 0.2 * (full > 0).sum() < (d > 0).sum() < 0.8 * (full > 0).sum()
 
 
-def test_cd_cloud_is_the_backprojected_png_depth_where_the_submap_renders_confidently(seq):
+def test_cd_cloud_is_the_backprojected_png_depth_coloured_where_the_submap_renders_confidently(seq):
     gt = seq[0].depth
-    msg = message(seq, "cd", depth_png=encode_depth_png(gt, 5000.0), depth_scale=5000.0)
+    g = gaussians_from_frames(seq, [0])
+    keep = g["means"][:, 0] < np.median(g["means"][:, 0])  # a cd submap has holes (what the next anchor sees went)
+    msg = message(seq, "cd", depth_png=encode_depth_png(gt, 5000.0), depth_scale=5000.0, gaussians={k: v[keep] for k, v in g.items()})
     pts, colours = submap_colored_cloud(msg, min_alpha=0.9)
-    covered = rendered_view(msg, RenderConfig(), 0.9)[0] > 0
-    ref = backproject_valid(np.where(covered, gt, 0.0), seq.intrinsics)
-    assert pts.shape == ref.shape and len(pts) > 0.8 * (gt > 0).sum()
+    ref = backproject_valid(gt, seq.intrinsics)
+    assert pts.shape == ref.shape  # every camera-depth point, covered by the render or not
     assert np.abs(pts - ref).max() < 1.5 / 5000.0 * 2  # PNG quantisation (0.2 mm steps), x/y scale with z
-    # Colours (for the registration's colour check) are the submap's render at those pixels.
-    assert colours.shape == pts.shape and np.abs(colours - seq[0].rgb[covered & (gt > 0)] / 255.0).mean() < 0.08
+    # Colours (for the registration's colour check) are the submap's render where it covers the pixel, NaN elsewhere.
+    covered = (rendered_view(msg, RenderConfig(), 0.9)[0] > 0)[gt > 0]
+    assert colours.shape == pts.shape and 0.2 < covered.mean() < 0.8
+    assert np.isfinite(colours[covered]).all() and np.isnan(colours[~covered]).all()
+    assert np.abs(colours[covered] - seq[0].rgb[gt > 0][covered] / 255.0).mean() < 0.08
     # A cd submap without Gaussians: the whole PNG, no colours.
     bare = message(seq, "cd", depth_png=encode_depth_png(gt, 5000.0), depth_scale=5000.0, gaussians={k: v[:0] for k, v in msg.gaussians.items()})
     assert submap_colored_cloud(bare)[1] is None and len(submap_cloud(bare)) == (gt > 0).sum()

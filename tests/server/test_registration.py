@@ -106,3 +106,13 @@ def test_colour_check_accepts_matching_and_rejects_mismatched_colours():
     wrong = register(source, target, p, colors, rng.permutation(colors))
     assert not wrong.accepted and "colour agreement" in wrong.reason
     assert register(source, target, p).color_agreement is None
+    # Points without colour (NaN, as in cd clouds) are left out of the check, not counted as mismatches...
+    partial = colors.copy()
+    partial[rng.random(len(partial)) < 0.5] = np.nan
+    half = register(source, target, p, colors, partial)
+    assert half.accepted and half.color_agreement > 0.9, half.reason
+    wrong_half = register(source, target, p, colors, np.where(np.isnan(partial), np.nan, rng.permutation(colors)))
+    assert not wrong_half.accepted and "colour agreement" in wrong_half.reason
+    # ...and with (almost) none coloured the check cannot run: rejected, not waved through.
+    bare = register(source, target, p, colors, np.full_like(colors, np.nan))
+    assert not bare.accepted and "too few coloured correspondences" in bare.reason and bare.color_agreement is None

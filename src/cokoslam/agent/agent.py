@@ -118,7 +118,7 @@ class Agent:
             feature = self._timed("descriptor", self.descriptor, frame.rgb, key=key)
         if decision.decision == "new_submap":
             if self.submap is not None:
-                self._timed("finalize", self._finalize, T_wc)
+                self._timed("finalize", self._finalize, T_wc, frame.depth)
                 if self.on_submap_finished is not None:
                     self.on_submap_finished(self)
             self.submap = Submap(self.n_submaps, GaussianModel(dtype=self.dtype))
@@ -139,13 +139,14 @@ class Agent:
         self.records.append(record)
         return record
 
-    def _finalize(self, next_anchor_pose: np.ndarray | None) -> None:
+    def _finalize(self, next_anchor_pose: np.ndarray | None, next_anchor_depth: np.ndarray | None = None) -> None:
         before = len(self.submap.model)
         stats = self.mapper.compact_submap(self.submap.model, self.submap.keyframes)
         if stats.iterations:
             log.info("agent %d submap %d: compaction kept %d of %d Gaussians (%d steps over %d keyframes)", self.agent_id,
                      self.submap.submap_id, stats.gaussians, before, stats.iterations, len(self.submap.keyframes))
-        msg = finalize_submap(self.submap, self.mode, self.run_id, self.agent_id, self.intr, self.render_cfg, next_anchor_pose)
+        msg = finalize_submap(self.submap, self.mode, self.run_id, self.agent_id, self.intr, self.render_cfg, next_anchor_pose,
+                               next_anchor_depth)
         self.emit(msg)
 
     def resume_at(self, poses: list[np.ndarray], records: list[FrameRecord], next_submap_id: int, anchor_pose: np.ndarray) -> None:

@@ -18,7 +18,8 @@ import torch
 from cokoslam.agent.mapper import Keyframe
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import GaussianModel
-from cokoslam.geometry.se3 import invert
+from cokoslam.geometry.projection import project
+from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.transport.messages import Mode, SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -59,12 +60,42 @@ def anchor_point_cloud(kf: Keyframe, intr: Intrinsics) -> np.ndarray:
     return np.concatenate([xyz, rgb], 1).astype(np.float32)
 
 
+# A Gaussian is on the surface the next anchor observes when its centre is within this distance
+# (or 3 of its standard deviations, whichever is larger) of that frame's depth along the ray.
+COVISIBLE_MARGIN_M = 0.05
+
+
 @torch.no_grad()
 def visible_from(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, render_cfg: RenderConfig) -> torch.Tensor:
     """[N] bool: Gaussians whose footprint lands in the image seen from T_wc (occlusion ignored)."""
     viewmat = torch.as_tensor(invert(T_wc), dtype=model.dtype)
     out = render_gaussians(model.means, model.quats, model.scales, model.opacities, model.colors, intr, viewmat, render_cfg)
     return out.radii > 0
+
+
+@torch.no_grad()
+def covisible_with(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, depth: np.ndarray, render_cfg: RenderConfig,
+                   margin: float = COVISIBLE_MARGIN_M) -> torch.Tensor:
+    """[N] bool: Gaussians the camera at T_wc actually sees: in its image (`visible_from`) and on the
+    surface its depth [H, W] observes at the centre's pixel, not hidden behind it.
+
+    Why not the frustum alone (the authors' rule): it also drops what the next anchor cannot see
+    (behind furniture, past its valid depth), which the next submap then never maps: measured on
+    the ablation's cd cells, merged PSNR 21.9 dB against 33.5 dB for rd."""
+    inside = visible_from(model, intr, T_wc, render_cfg).numpy()
+    cam = transform_points(model.means.detach().double().numpy(), invert(T_wc))
+    uv, z = project(cam, intr.K)
+    sigma = 3.0 * model.scales.detach().double().numpy().max(1)
+    on_surface = np.zeros(len(z), dtype=bool)
+    idx = np.flatnonzero(inside & (z > 1e-3))
+    if idx.size:
+        u = np.floor(uv[idx, 0] + 0.5).astype(np.int64)
+        v = np.floor(uv[idx, 1] + 0.5).astype(np.int64)
+        ok = (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
+        idx, u, v = idx[ok], u[ok], v[ok]
+        observed = depth[v, u]
+        on_surface[idx] = (observed > 0) & (np.abs(z[idx] - observed) <= np.maximum(margin, sigma[idx]))
+    return torch.from_numpy(on_surface)
 
 
 def finalize_submap(
@@ -75,15 +106,20 @@ def finalize_submap(
     intr: Intrinsics,
     render_cfg: RenderConfig,
     next_anchor_pose: np.ndarray | None = None,
+    next_anchor_depth: np.ndarray | None = None,
 ) -> SubmapMessage:
-    """The wire message of a finished submap in transmission mode `mode`."""
+    """The wire message of a finished submap in transmission mode `mode` (cd: without the Gaussians
+    the next anchor sees, `covisible_with` when its depth is given, else `visible_from`)."""
     if not submap.keyframes:
         raise ValueError(f"submap {submap.submap_id} has no keyframes")
     model = submap.model
     if mode == "cd" and next_anchor_pose is not None and len(model):
         # The next submap maps this region again, and registration uses the camera depth, not
         # renders of these Gaussians: drop what the next anchor sees (keep the copy in memory intact).
-        keep = ~visible_from(model, intr, next_anchor_pose, render_cfg)
+        if next_anchor_depth is not None:
+            keep = ~covisible_with(model, intr, next_anchor_pose, next_anchor_depth, render_cfg)
+        else:
+            keep = ~visible_from(model, intr, next_anchor_pose, render_cfg)
         model = GaussianModel.from_raw({k: v[keep] for k, v in model.raw().items()})
     raw = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.raw().items()}
     features = [kf.feature for kf in submap.keyframes]

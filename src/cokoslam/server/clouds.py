@@ -124,11 +124,13 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
         if msg.n_gaussians == 0:
             return backproject_valid(depth, msg.intrinsics), None
         # Colours for the registration's colour check come from the submap's own render at the
-        # anchor (the Gaussians travel in every mode); pixels it does not cover confidently go.
-        # Without them a wrong cd loop went through (measured: 6.1 m / 180 deg off, accepted).
+        # anchor (the Gaussians travel in every mode); without them a wrong cd loop went through
+        # (measured: 6.1 m / 180 deg off, accepted). A cd submap lacks what the next anchor sees,
+        # so its render has holes: every camera-depth point stays, uncovered ones get NaN colours,
+        # which the colour check leaves out.
         rendered, rgb = rendered_view(msg, RenderConfig() if render_cfg is None else render_cfg, min_alpha)
-        depth = np.where(rendered > 0, depth, 0.0)
-        return backproject_valid(depth, msg.intrinsics), rgb[depth > 0]
+        colours = np.where((rendered > 0)[..., None], rgb, np.nan)
+        return backproject_valid(depth, msg.intrinsics), colours[depth > 0]
     if msg.mode == "pcd":
         if msg.point_cloud is None:
             raise ValueError(f"{where}: no transmitted point cloud (pcd needs msg.point_cloud)")
@@ -151,6 +153,13 @@ def voxel_downsample(points: np.ndarray, colors: np.ndarray | None, voxel: float
 
     if voxel <= 0 or len(points) == 0:
         return points, colors
+    if colors is not None:
+        unknown = ~np.isfinite(colors).all(1)
+        if unknown.any() and not unknown.all():
+            # Averaging would spread NaN over every voxel a colourless point shares: keep the two apart.
+            known_pts, known_cols = voxel_downsample(points[~unknown], colors[~unknown], voxel)
+            other_pts, other_cols = voxel_downsample(points[unknown], colors[unknown], voxel)
+            return np.concatenate([known_pts, other_pts]), np.concatenate([known_cols, np.full_like(other_cols, np.nan)])
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     if colors is not None:
         pc.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64))

@@ -32,6 +32,11 @@ from cokoslam.geometry.se3 import rotation_angle_deg
 
 log = logging.getLogger(__name__)
 
+# The colour check needs enough correspondences whose both points carry a colour (cd clouds have
+# uncoloured points); with fewer it cannot verify the pose and the loop is rejected.
+MIN_COLORED_CORRESPONDENCES = 100
+MIN_COLORED_FRACTION = 0.2
+
 
 @dataclass(frozen=True)
 class RegistrationParams:
@@ -177,10 +182,14 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
         # independent observations with noise sigma = icp_distance.
         info = np.asarray(raw) * (min(n_corr, p.information_points) / n_corr) / (p.icp_distance**2)
     color_agreement = None
+    colored = 0
     if use_colors and n_corr > 0:
         corr = np.asarray(icp.correspondence_set)
         diff = np.abs(np.asarray(src_fine.colors)[corr[:, 0]] - np.asarray(tgt_fine.colors)[corr[:, 1]]).mean(1)
-        color_agreement = float((diff <= p.color_tolerance).mean())
+        known = np.isfinite(diff)  # NaN: a point without colour (cd clouds where the submap's render has holes)
+        colored = int(known.sum())
+        if colored >= max(MIN_COLORED_CORRESPONDENCES, MIN_COLORED_FRACTION * n_corr):
+            color_agreement = float((diff[known] <= p.color_tolerance).mean())
     dT = np.linalg.inv(T_coarse) @ T
     correction_m, correction_deg = float(np.linalg.norm(dT[:3, 3])), rotation_angle_deg(dT[:3, :3])
     reasons = []
@@ -192,7 +201,9 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     # colours the final pose is verified directly, and RANSAC on coarse voxels is often this far off.
     if check_correction and not use_colors and (correction_m > p.max_icp_correction_m or correction_deg > p.max_icp_correction_deg):
         reasons.append(f"ICP moved {correction_m:.3f} m / {correction_deg:.1f} deg from RANSAC")
-    if use_colors and (color_agreement or 0.0) < p.min_color_agreement:
-        reasons.append(f"colour agreement {color_agreement or 0.0:.2f} < {p.min_color_agreement}")
+    if use_colors and color_agreement is None:
+        reasons.append(f"too few coloured correspondences ({colored} of {n_corr}) for the colour check")
+    elif use_colors and color_agreement < p.min_color_agreement:
+        reasons.append(f"colour agreement {color_agreement:.2f} < {p.min_color_agreement}")
     return RegistrationResult(T, float(icp.fitness), float(icp.inlier_rmse), ransac_fitness, n_corr, info,
                               not reasons, "; ".join(reasons) or "ok", time.perf_counter() - t0, color_agreement)
