@@ -2,8 +2,9 @@
 
 Transmission modes:
   rd  - Gaussians + keyframe poses + keyframe features only (the server renders depth itself);
-  cd  - also the anchor keyframe's depth as a lossless 16-bit PNG, and the Gaussians visible from
-        the next submap's first keyframe are dropped (that region is mapped again there);
+  cd  - also the anchor keyframe's depth as a lossless 16-bit PNG, and the Gaussians the next
+        submap's first keyframe sees (on its observed depth, `covisible_with`) are dropped: that
+        region is mapped again there;
   pcd - also the anchor keyframe's coloured point cloud (the MAGiC-SLAM baseline).
 """
 
