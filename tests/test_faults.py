@@ -384,11 +384,12 @@ def test_route_duplicates_holds_back_and_flushes_in_order():
 
 
 def test_checkpoint_round_trip_and_refusals(tmp_path):
-    from cokoslam.agent.checkpoint import Checkpoint, CheckpointError, FrameState, load_checkpoint, save_checkpoint
+    from cokoslam.agent.agent import FrameRecord
+    from cokoslam.agent.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 
     poses = np.stack([np.eye(4) + 1e-3 * np.random.default_rng(k).standard_normal((4, 4)) for k in range(3)])
-    records = [FrameState(k, "keyframe" if k else "new_submap", 0, "origin", float("nan"), 0.125 * k) for k in range(3)]
-    ckpt = Checkpoint(RUN, 1, 40, 3, 1, poses, records, poses[2] + 1.0)
+    records = [FrameRecord(k, poses[k], "keyframe" if k else "new_submap", 0, "origin", float("nan"), 0.125 * k) for k in range(3)]
+    ckpt = Checkpoint(RUN, 1, 40, 3, 1, records, poses[2] + 1.0)
     save_checkpoint(tmp_path, ckpt)
     back = load_checkpoint(tmp_path, RUN, 1, 40)
     assert np.array_equal(back.poses, poses) and np.array_equal(back.anchor_pose, poses[2] + 1.0)  # exact, not approximate
@@ -439,7 +440,7 @@ def test_ack_log_survives_a_cut_line_and_requeue_skips_acked(tmp_path):
 
     outbox = Outbox()
     n = len(datas)
-    ckpt = Checkpoint(RUN, 0, 40, 20, n, np.zeros((20, 4, 4)), [], np.eye(4))
+    ckpt = Checkpoint(RUN, 0, 40, 20, n, [], np.eye(4))  # only the submap count matters here
     assert requeue_unacked(outbox, folder, ckpt, log.acked()) == list(range(1, n))
     assert outbox.sent == datas[1:]
     # An ack naming another version does not count: that submap is re-sent.

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cokoslam.agent.agent import FrameRecord
 from cokoslam.fileio import _fsync_dir, write_atomic
 
 log = logging.getLogger(__name__)
@@ -47,27 +48,18 @@ class CheckpointError(ValueError):
 
 
 @dataclass
-class FrameState:
-    """One processed frame as the checkpoint keeps it (an `agent.FrameRecord` without the pose)."""
-
-    frame_index: int
-    decision: str
-    submap_id: int
-    init_source: str
-    distance_to_keyframes: float
-    distance_to_anchor: float
-
-
-@dataclass
 class Checkpoint:
     run_id: str
     agent_id: int
     frames: int  # length of the sequence, to refuse a checkpoint of another dataset
     first_frame: int  # position in the sequence where processing continues (== frames when finished)
     next_submap_id: int
-    poses: np.ndarray  # [first_frame, 4, 4] camera-to-world of the frames before first_frame
-    records: list[FrameState]
+    records: list[FrameRecord]  # the frames before first_frame, with their camera-to-world poses
     anchor_pose: np.ndarray | None  # pose of frame first_frame (the next submap's anchor); None when finished
+
+    @property
+    def poses(self) -> np.ndarray:  # [first_frame, 4, 4]
+        return np.asarray([r.T_wc for r in self.records], dtype=np.float64).reshape(-1, 4, 4)
 
     @property
     def finished(self) -> bool:
@@ -83,10 +75,8 @@ def checkpoint_from_agent(agent, frames: int) -> Checkpoint:
     recorded), or, after `finish()`, every frame is recorded and there is no anchor."""
     first = len(agent.records)
     anchor = agent.poses[first] if len(agent.poses) > first else None
-    records = [FrameState(r.frame_index, r.decision, r.submap_id, r.init_source, r.distance_to_keyframes, r.distance_to_anchor)
-               for r in agent.records]
-    return Checkpoint(agent.run_id, agent.agent_id, frames, first, agent.n_submaps, np.asarray(agent.poses[:first]).reshape(-1, 4, 4),
-                      records, None if anchor is None else np.asarray(anchor))
+    return Checkpoint(agent.run_id, agent.agent_id, frames, first, agent.n_submaps, list(agent.records),
+                      None if anchor is None else np.asarray(anchor))
 
 
 def save_checkpoint(folder: Path, ckpt: Checkpoint) -> None:
@@ -109,11 +99,13 @@ def load_checkpoint(folder: Path, run_id: str, agent_id: int, frames: int) -> Ch
         return None
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
+        poses = np.asarray(doc["poses"], dtype=np.float64).reshape(-1, 4, 4)
+        if len(poses) != len(doc["records"]):
+            raise ValueError(f"{len(poses)} poses for {len(doc['records'])} records")
         ckpt = Checkpoint(
             doc["run_id"], int(doc["agent_id"]), int(doc["frames"]), int(doc["first_frame"]), int(doc["next_submap_id"]),
-            np.asarray(doc["poses"], dtype=np.float64).reshape(-1, 4, 4),
-            [FrameState(int(f), str(d), int(s), str(i), math.nan if a is None else float(a), math.nan if b is None else float(b))
-             for f, d, s, i, a, b in doc["records"]],
+            [FrameRecord(int(f), T, str(d), int(s), str(i), math.nan if a is None else float(a), math.nan if b is None else float(b))
+             for T, (f, d, s, i, a, b) in zip(poses, doc["records"])],
             None if doc["anchor_pose"] is None else np.asarray(doc["anchor_pose"], dtype=np.float64).reshape(4, 4),
         )
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -123,8 +115,8 @@ def load_checkpoint(folder: Path, run_id: str, agent_id: int, frames: int) -> Ch
     if (ckpt.run_id, ckpt.agent_id, ckpt.frames) != (run_id, agent_id, frames):
         raise CheckpointError(f"{path}: checkpoint of run {ckpt.run_id!r} agent {ckpt.agent_id} ({ckpt.frames} frames), "
                               f"not of run {run_id!r} agent {agent_id} ({frames} frames)")
-    if len(ckpt.poses) != ckpt.first_frame or len(ckpt.records) != ckpt.first_frame or (ckpt.anchor_pose is None) != ckpt.finished:
-        raise CheckpointError(f"{path}: inconsistent checkpoint ({len(ckpt.poses)} poses, {len(ckpt.records)} records, "
+    if len(ckpt.records) != ckpt.first_frame or (ckpt.anchor_pose is None) != ckpt.finished:
+        raise CheckpointError(f"{path}: inconsistent checkpoint ({len(ckpt.records)} records, "
                               f"first frame {ckpt.first_frame} of {ckpt.frames})")
     return ckpt
 

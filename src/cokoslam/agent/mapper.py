@@ -12,6 +12,7 @@ end; Gaussians with opacity below `prune_opacity` are pruned at the end of the c
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 
@@ -57,11 +58,13 @@ class CompactionParams:
     epsilon: float
     start: float
     end: float
-    phase: str = "mapping"  # "mapping": in every mapping call (the paper) | "finalize": once per submap | "both"
-    finalize_iterations: int = 150
-    finalize_kappa: float = 0.5
+    # "mapping": in every mapping call (the paper) | "finalize": once per submap | "both". The
+    # finalize defaults are neutral (no steps); the tuned values live in the config (CompactionConfig).
+    phase: str = "mapping"
+    finalize_iterations: int = 0
+    finalize_kappa: float = 1.0
     finalize_start: float = 0.0
-    finalize_end: float = 0.6
+    finalize_end: float = 1.0
     finalize_lr_scale: float = 1.0  # finalize phase: learning rates of all but the opacities, times this
 
 
@@ -245,7 +248,7 @@ class Mapper:
         c = self.compaction
         if c is None or c.phase not in ("finalize", "both") or c.finalize_iterations <= 0 or len(model) == 0:
             return MappingStats(0, 0, 0, len(model), float("nan"), 0)
-        phase = CompactionParams(c.delta, c.finalize_kappa, c.epsilon, c.finalize_start, c.finalize_end)
+        phase = dataclasses.replace(c, kappa=c.finalize_kappa, start=c.finalize_start, end=c.finalize_end)
         # The submap is converged: smaller steps for everything but the opacities (which ADMM drives)
         # keep a fresh Adam's first full-size steps from undoing it.
         k, lr = c.finalize_lr_scale, self.p.lr

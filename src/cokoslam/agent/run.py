@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from cokoslam.agent.agent import Agent, FrameRecord, build_agent
+from cokoslam.agent.agent import Agent, build_agent
 from cokoslam.agent.checkpoint import Checkpoint, checkpoint_from_agent, save_checkpoint
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
@@ -113,8 +113,7 @@ def run_agent(
     start = 0
     if resume_from is not None:
         start = resume_from.first_frame
-        records = [FrameRecord(r.frame_index, resume_from.poses[k], r.decision, r.submap_id, r.init_source, r.distance_to_keyframes,
-                               r.distance_to_anchor) for k, r in enumerate(resume_from.records)]
+        records = list(resume_from.records)
         if resume_from.finished:  # killed after the last submap: nothing left to map
             agent.poses, agent.records, agent.n_submaps = list(resume_from.poses), records, resume_from.next_submap_id
         else:

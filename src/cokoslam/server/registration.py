@@ -105,6 +105,17 @@ def _features(pc, p: RegistrationParams):
     return down, fpfh
 
 
+def _failed(reason: str, t0: float) -> RegistrationResult:
+    return RegistrationResult(np.eye(4), 0.0, float("inf"), 0.0, 0, np.zeros((6, 6)), False, reason, time.perf_counter() - t0)
+
+
+def _input_clouds(source_points, target_points, source_colors, target_colors):
+    """Open3D clouds of both inputs, with colours only when both have them: (src, tgt, use_colors)."""
+    use_colors = source_colors is not None and target_colors is not None
+    return (_cloud(source_points, source_colors if use_colors else None), _cloud(target_points, target_colors if use_colors else None),
+            use_colors)
+
+
 def register(source_points: np.ndarray, target_points: np.ndarray, p: RegistrationParams = RegistrationParams(),
              source_colors: np.ndarray | None = None, target_colors: np.ndarray | None = None) -> RegistrationResult:
     """Register two clouds [M, 3] (each in its own anchor camera frame) with no initial guess.
@@ -114,13 +125,11 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
 
     reg = o3d.pipelines.registration
     t0 = time.perf_counter()
-    fail = lambda reason, T=np.eye(4), rf=0.0: RegistrationResult(T, 0.0, float("inf"), rf, 0, np.zeros((6, 6)), False, reason, time.perf_counter() - t0)  # noqa: E731
+    fail = lambda reason: _failed(reason, t0)  # noqa: E731
     if len(source_points) < 100 or len(target_points) < 100:
         return fail(f"too few points ({len(source_points)}, {len(target_points)})")
     o3d.utility.random.seed(p.seed)
-    use_colors = source_colors is not None and target_colors is not None
-    src = _cloud(source_points, source_colors if use_colors else None)
-    tgt = _cloud(target_points, target_colors if use_colors else None)
+    src, tgt, use_colors = _input_clouds(source_points, target_points, source_colors, target_colors)
     src_down, src_fpfh = _features(src, p)
     tgt_down, tgt_fpfh = _features(tgt, p)
     if len(src_down.points) < 10 or len(tgt_down.points) < 10:
@@ -145,11 +154,8 @@ def register_from_guess(source_points: np.ndarray, target_points: np.ndarray, T_
     origin it is arbitrary, which is the failure this baseline shows."""
     t0 = time.perf_counter()
     if len(source_points) < 100 or len(target_points) < 100:
-        return RegistrationResult(np.eye(4), 0.0, float("inf"), 0.0, 0, np.zeros((6, 6)), False,
-                                  f"too few points ({len(source_points)}, {len(target_points)})", time.perf_counter() - t0)
-    use_colors = source_colors is not None and target_colors is not None
-    src = _cloud(source_points, source_colors if use_colors else None)
-    tgt = _cloud(target_points, target_colors if use_colors else None)
+        return _failed(f"too few points ({len(source_points)}, {len(target_points)})", t0)
+    src, tgt, use_colors = _input_clouds(source_points, target_points, source_colors, target_colors)
     return _refine_and_check(src, tgt, np.asarray(T_guess, dtype=np.float64), float("nan"), p, use_colors, t0, check_correction=False)
 
 
