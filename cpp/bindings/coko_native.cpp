@@ -15,6 +15,7 @@
 #include "cokoslam/core/quaternion.hpp"
 #include "cokoslam/raster/bin.hpp"
 #include "cokoslam/raster/camera.hpp"
+#include "cokoslam/raster/pose_gn.hpp"
 #include "cokoslam/raster/project.hpp"
 #include "cokoslam/raster/rasterize_bwd.hpp"
 #include "cokoslam/raster/rasterize_fwd.hpp"
@@ -213,6 +214,45 @@ void quat_to_rotmat_binding(CArray<const scalar_t> quats, CArray<scalar_t> out, 
   coko::quat_to_rotmat(quats.data(), n, out.data(), num_threads);
 }
 
+// Tracking: Gauss-Newton normal equations of the pose (cokoslam/raster/pose_gn.hpp). Returns
+// (H [6, 6], g [6], cost, count) as numpy arrays and scalars.
+template <typename S>
+nb::tuple pose_normal_equations(CArray<const S> means_cam, CArray<const S> means2d, CArray<const S> conics,
+                                CArray<const S> opacities, CArray<const S> colors, CArray<const S> depths,
+                                CArray<const int32_t> radii, CArray<const int64_t> tile_offsets,
+                                CArray<const int32_t> tile_gauss, CArray<const int32_t> tile_slot,
+                                CArray<const int64_t> gauss_offsets, const cr::CompositeParams& params,
+                                CArray<const S> gt_rgb, CArray<const S> gt_depth, double fx, double fy,
+                                double w_color, double w_depth, double huber_color, double huber_depth,
+                                double depth_outlier, double alpha_power, bool color_needs_depth, int pixel_step,
+                                int num_threads) {
+  const int64_t n = int64_t(means2d.shape(0));
+  const int64_t h = params.height, w = params.width;
+  check_shape(means_cam, {n, 3}, "means_cam");
+  check_shape(means2d, {n, 2}, "means2d");
+  check_shape(conics, {n, 3}, "conics");
+  check_shape(opacities, {n}, "opacities");
+  check_shape(colors, {n, 3}, "colors");
+  check_shape(depths, {n}, "depths");
+  check_shape(radii, {n}, "radii");
+  check_shape(gt_rgb, {h, w, 3}, "gt_rgb");
+  check_shape(gt_depth, {h, w}, "gt_depth");
+  if (pixel_step < 1) throw std::invalid_argument("native raster op: pixel_step must be >= 1");
+  const cr::BinsView bins = bins_view(tile_offsets, tile_gauss, tile_slot, gauss_offsets, n, params);
+  const cr::PoseGNParams gn{fx, fy, w_color, w_depth, huber_color, huber_depth, depth_outlier, alpha_power,
+                            color_needs_depth, pixel_step};
+  std::vector<double> H(36), g(6);
+  double cost = 0;
+  int64_t count = 0;
+  {
+    nb::gil_scoped_release release;
+    cr::pose_normal_equations(means_cam.data(), means2d.data(), conics.data(), opacities.data(), colors.data(),
+                              depths.data(), radii.data(), n, bins, params, gt_rgb.data(), gt_depth.data(), gn,
+                              H.data(), g.data(), &cost, &count, num_threads);
+  }
+  return nb::make_tuple(to_numpy(std::move(H)), to_numpy(std::move(g)), cost, count);
+}
+
 template <typename S>
 void def_typed(nb::module_& m) {
   m.def("_project", &project_fwd<S>, nb::arg("means"), nb::arg("quats"), nb::arg("scales"), nb::arg("camera"),
@@ -234,9 +274,56 @@ void def_typed(nb::module_& m) {
         nb::arg("v_conics"), nb::arg("v_opacities"), nb::arg("v_colors"), nb::arg("v_depths"),
         nb::arg("num_threads") = 0);
   m.def("_quat_to_rotmat", &quat_to_rotmat_binding<S>, nb::arg("quats"), nb::arg("out"), nb::arg("num_threads") = 0);
+  m.def("_pose_normal_equations", &pose_normal_equations<S>, nb::arg("means_cam"), nb::arg("means2d"),
+        nb::arg("conics"), nb::arg("opacities"), nb::arg("colors"), nb::arg("depths"), nb::arg("radii"),
+        nb::arg("tile_offsets"), nb::arg("tile_gauss"), nb::arg("tile_slot"), nb::arg("gauss_offsets"),
+        nb::arg("params"), nb::arg("gt_rgb"), nb::arg("gt_depth"), nb::arg("fx"), nb::arg("fy"), nb::arg("w_color"),
+        nb::arg("w_depth"), nb::arg("huber_color"), nb::arg("huber_depth"), nb::arg("depth_outlier"),
+        nb::arg("alpha_power"), nb::arg("color_needs_depth"), nb::arg("pixel_step"), nb::arg("num_threads") = 0);
 }
 
 }  // namespace
+
+// ----- Mapping loss (cokoslam/loss/mapping_loss.hpp), for cokoslam.losses -------------------------
+// Value and gradient of the mapper's per-view loss in one call; the gradients go to the
+// caller-allocated grad_rgb [H, W, 3] and grad_depth [H, W] when need_grad (else they are untouched).
+// Returns (loss, l1_color, ssim, l1_depth, valid pixels).
+#include "cokoslam/loss/mapping_loss.hpp"
+
+namespace {
+
+template <typename S>
+nb::tuple mapping_loss_binding(CArray<const S> rgb, CArray<const S> depth, CArray<const S> rgb_gt,
+                               CArray<const S> depth_gt, double rho, double lambda_c, double lambda_d,
+                               bool need_grad, CArray<S> grad_rgb, CArray<S> grad_depth, int num_threads) {
+  check_shape(depth, {-1, -1}, "depth");
+  const int64_t h = int64_t(depth.shape(0)), w = int64_t(depth.shape(1));
+  if (h < 1 || w < 1) throw std::invalid_argument("native mapping loss: the image must have at least one pixel");
+  check_shape(rgb, {h, w, 3}, "rgb");
+  check_shape(rgb_gt, {h, w, 3}, "rgb_gt");
+  check_shape(depth_gt, {h, w}, "depth_gt");
+  check_shape(grad_rgb, {h, w, 3}, "grad_rgb");
+  check_shape(grad_depth, {h, w}, "grad_depth");
+  const coko::loss::MappingLossWeights weights{rho, lambda_c, lambda_d};
+  coko::loss::MappingLossValue v;
+  {
+    nb::gil_scoped_release release;
+    v = coko::loss::mapping_loss<S>(rgb.data(), depth.data(), rgb_gt.data(), depth_gt.data(), h, w, weights,
+                                    need_grad ? grad_rgb.data() : nullptr, need_grad ? grad_depth.data() : nullptr,
+                                    num_threads);
+  }
+  return nb::make_tuple(v.loss, v.l1_color, v.ssim, v.l1_depth, v.valid);
+}
+
+template <typename S>
+void def_mapping_loss(nb::module_& m) {
+  m.def("_mapping_loss", &mapping_loss_binding<S>, nb::arg("rgb"), nb::arg("depth"), nb::arg("rgb_gt"),
+        nb::arg("depth_gt"), nb::arg("rho"), nb::arg("lambda_c"), nb::arg("lambda_d"), nb::arg("need_grad"),
+        nb::arg("grad_rgb"), nb::arg("grad_depth"), nb::arg("num_threads") = 0);
+}
+
+}  // namespace
+// ----- end of the mapping loss block ------------------------------------------------------------
 
 NB_MODULE(_native, m) {
   m.doc() = "Coko-SLAM native CPU kernels (private; use cokoslam.rasterizer)";
@@ -254,4 +341,6 @@ NB_MODULE(_native, m) {
 
   def_typed<float>(m);
   def_typed<double>(m);
+  def_mapping_loss<float>(m);  // mapping loss block
+  def_mapping_loss<double>(m);
 }

@@ -56,6 +56,24 @@ def test_tracking_recovers_the_camera_motion(tiny_seq):
     assert np.linalg.norm(err[:3, 3]) < 0.5 * err_init and rotation_angle_deg(err[:3, :3]) < 1.0
 
 
+def test_gauss_newton_tracking_recovers_a_perturbed_pose(tiny_seq):
+    """Levenberg-Marquardt on the native normal equations (what the agent runs from its motion
+    prediction): from 0.95 cm / 0.31 deg off frame 4's true pose, measured 0.28 cm / 0.07 deg after
+    8 passes; bounds at about twice that. (From frame 0's pose, 6 cm away, GN creeps: it is a local
+    method, the agent starts it from constant velocity.)"""
+    from cokoslam.rasterizer.pose_gn import left_perturbation
+
+    _, _, model, _, _ = mapped_first_frame(tiny_seq)
+    cfg = load_config("synthetic", ["dataset.resize=null", "tracking.iterations=0", "tracking.gn_iterations=8"])
+    tracker = Tracker(tracker_params(cfg), tiny_seq.intrinsics, None, render_config(cfg))
+    frame, gt = tiny_seq[4], tiny_seq.gt_poses[4]
+    start = gt @ left_perturbation(np.array([0.007, -0.005, 0.004, 0.004, -0.003, 0.002]))
+    T_wc, initial, final, passes = tracker.refine_gauss_newton(model, start, frame.rgb, frame.depth)
+    err = invert(gt) @ T_wc
+    assert final < initial and passes <= 9
+    assert np.linalg.norm(err[:3, 3]) < 0.006 and rotation_angle_deg(err[:3, :3]) < 0.15
+
+
 def test_initial_pose_selection_prefers_the_candidate_the_map_explains(tiny_seq):
     # An odometry result that slid 12 cm sideways (as point-to-plane does along a wall) must lose to
     # the motion model, and a pose that looks away from the map must not win by rendering nothing.

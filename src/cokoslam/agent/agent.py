@@ -170,7 +170,9 @@ def tracker_params(cfg: CokoConfig) -> TrackerParams:
     t = cfg.tracking
     return TrackerParams(t.iterations, t.w_color, t.lr_rotation, t.lr_translation, t.init_error_ratio, t.extra_iterations_factor,
                          t.filter_outlier_depth, t.outlier_depth_factor, t.alpha_power, t.mask_invalid_depth,
-                         t.converge_tol, t.converge_patience, t.select_init, t.second_odometry_gate)
+                         t.converge_tol, t.converge_patience, t.select_init, t.second_odometry_gate,
+                         t.gn_iterations, t.gn_pixel_step, t.gn_huber_color, t.gn_huber_depth, t.gn_depth_outlier,
+                         t.gn_min_step)
 
 
 def mapper_params(cfg: CokoConfig) -> MapperParams:

@@ -1,4 +1,11 @@
-"""Per-frame camera tracking (DESIGN §4): odometry initialisation, then photometric refinement.
+"""Per-frame camera tracking (DESIGN §4): odometry initialisation, then refinement against the submap.
+
+Two refinements, run in this order when enabled:
+- Gauss-Newton (`gn_iterations` > 0): Levenberg-Marquardt on the 6-DoF pose, each step one native
+  pass that renders the frozen submap and accumulates J^T W J and J^T W r of a robust (Huber,
+  L1-like) version of the loss below (rasterizer/pose_gn.py). A handful of passes, each costing
+  about one forward+backward render, replace tens of Adam steps.
+- Photometric Adam steps (`iterations` > 0), the reference method, described next.
 
 The initial pose is chosen among candidates (odometry, constant velocity) by the frame-to-model
 residual at each, so an odometry result that slid along a plane loses to the motion model.
@@ -31,6 +38,8 @@ from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.geometry.se3 import invert
 from cokoslam.geometry.torch_ops import pose_from_quat_trans, quat_multiply, transform_gaussians
 from cokoslam.gaussians.model import GaussianModel
+from cokoslam.rasterizer import Camera, RasterSettings
+from cokoslam.rasterizer.pose_gn import PoseGNWeights, left_perturbation, pose_normal_equations
 from cokoslam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -52,6 +61,12 @@ class TrackerParams:
     converge_patience: int = 5
     select_init: bool = True
     second_odometry_gate: float = 0.02  # metres between the first odometry and constant velocity
+    gn_iterations: int = 0  # Levenberg-Marquardt steps on the pose (native normal equations), before the photometric steps
+    gn_pixel_step: int = 1  # every k-th row and column in those steps
+    gn_huber_color: float = 0.01
+    gn_huber_depth: float = 0.01  # metres
+    gn_depth_outlier: float = 0.1  # metres: depth residuals above this are ignored
+    gn_min_step: float = 1e-5  # stop when the step is below this (metres and radians)
 
 
 @dataclass(frozen=True)
@@ -148,6 +163,57 @@ class Tracker:
         weighted, _ = self._residual(out, gt_rgb, gt_depth, depth_valid)
         return weighted.sum() / float(gt_depth.numel())
 
+    def refine_gauss_newton(self, model: GaussianModel, T_init: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float, float, int]:
+        """Levenberg-Marquardt on the camera pose against the frozen submap: each step is one native
+        pass that renders and accumulates the normal equations (rasterizer/pose_gn.py); a step is
+        kept only when it lowers the robust cost, else the damping grows. Returns (T_wc, initial
+        cost, final cost, passes)."""
+        dtype = model.dtype
+        viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype)
+        settings = self.render_cfg.settings if self.render_cfg.settings is not None else RasterSettings()
+        with torch.no_grad():
+            means0, quats0 = transform_gaussians(viewmat0, model.means.detach(), model.quats.detach())
+            identity = torch.eye(4, dtype=dtype)
+            cam = Camera(viewmat=identity, fx=self.intr.fx, fy=self.intr.fy, cx=self.intr.cx, cy=self.intr.cy,
+                         width=self.intr.width, height=self.intr.height)
+            frozen = (means0, quats0, model.scales.detach(), model.opacities.detach(), model.colors.detach())
+            visible = render_gaussians(*frozen, self.intr, identity, self.render_cfg).radii > 0
+            if not bool(visible.any()):
+                return T_init, float("nan"), float("nan"), 0
+            means0, quats0, scales, opac, colors = (x[visible] for x in frozen)
+        gt_rgb = torch.as_tensor(rgb, dtype=dtype) / 255.0
+        gt_depth = torch.as_tensor(depth, dtype=dtype)
+        weights = PoseGNWeights(w_color=self.p.w_color, huber_color=self.p.gn_huber_color, huber_depth=self.p.gn_huber_depth,
+                                depth_outlier=self.p.gn_depth_outlier, alpha_power=self.p.alpha_power,
+                                color_needs_depth=self.p.mask_invalid_depth, pixel_step=self.p.gn_pixel_step)
+        def equations(D: np.ndarray):
+            Dt = torch.as_tensor(D, dtype=dtype)
+            means = means0 @ Dt[:3, :3].T + Dt[:3, 3]
+            return pose_normal_equations(means, quats0, scales, opac, colors, cam, settings, gt_rgb, gt_depth, weights)
+
+        D = np.eye(4)
+        ne = equations(D)
+        initial, passes, damping = ne.cost, 1, 1e-4
+        for _ in range(self.p.gn_iterations):
+            if ne.count < 6:
+                break
+            H = ne.H + damping * np.diag(np.diag(ne.H) + 1e-12)
+            try:
+                step = np.linalg.solve(H, -ne.g)
+            except np.linalg.LinAlgError:
+                break
+            D_new = left_perturbation(step) @ D
+            ne_new = equations(D_new)
+            passes += 1
+            if ne_new.cost <= ne.cost:
+                D, ne, damping = D_new, ne_new, max(damping / 4, 1e-7)
+                if np.abs(step).max() < self.p.gn_min_step:
+                    break
+            else:
+                damping *= 8
+        D[:3, :3] = _orthonormalise(D[:3, :3])
+        return invert(D @ invert(T_init)), initial, ne.cost, passes
+
     def refine(self, model: GaussianModel, T_init: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """Photometric refinement of T_init against `model`; returns (T_wc, initial loss, best loss, iterations)."""
         dtype = model.dtype
@@ -211,6 +277,12 @@ class Tracker:
             T_init, source = candidates[0]
         if len(model) == 0:
             return TrackingResult(T_init, source, float("nan"), float("nan"), 0)
+        gn_passes, gn_initial, gn_final = 0, float("nan"), float("nan")
+        if self.p.gn_iterations > 0:
+            T_init, gn_initial, gn_final, gn_passes = self.refine_gauss_newton(model, T_init, frame.rgb, frame.depth)
+            source += "+gn"
+        if self.p.iterations == 0:
+            return TrackingResult(T_init, source, gn_initial, gn_final, gn_passes)
         T_wc, initial, final, iters = self.refine(model, T_init, frame.rgb, frame.depth)
         return TrackingResult(T_wc, source, initial, final, iters)
 

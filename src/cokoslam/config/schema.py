@@ -58,6 +58,12 @@ class TrackingConfig(Section):
     mask_invalid_depth: bool = Field(False, description="also mask the colour loss where depth is invalid")
     converge_tol: float = Field(0.0, ge=0, description="stop early when the best loss improved by less than this fraction over converge_patience steps (0 = never; the reference)")
     converge_patience: int = Field(5, ge=1)
+    gn_iterations: int = Field(0, ge=0, description="Levenberg-Marquardt steps on the pose before the photometric steps, each one native pass accumulating the normal equations of the robust tracking residual (rasterizer/pose_gn.py; 0 = off, the reference)")
+    gn_pixel_step: int = Field(1, ge=1, description="Gauss-Newton: use every k-th row and column")
+    gn_huber_color: float = Field(0.01, gt=0, description="Gauss-Newton: Huber threshold of the colour residual (colour in [0, 1])")
+    gn_huber_depth: float = Field(0.01, gt=0, description="Gauss-Newton: Huber threshold of the depth residual (metres)")
+    gn_depth_outlier: float = Field(0.1, gt=0, description="Gauss-Newton: depth residuals above this (metres) are ignored")
+    gn_min_step: float = Field(1e-5, gt=0, description="Gauss-Newton: stop when the step is below this (metres, radians)")
     select_init: bool = Field(True, description="pick the initial pose among odometry and constant velocity by the residual against the submap (false: odometry whenever it succeeds)")
 
 
