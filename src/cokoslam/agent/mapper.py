@@ -23,8 +23,8 @@ from scipy.spatial import cKDTree
 
 from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
-from cokoslam.evaluation.image import ssim
 from cokoslam.gaussians.model import GaussianModel, LearningRates
+from cokoslam.losses import mapping_loss
 from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.types import Intrinsics
 
@@ -175,13 +175,9 @@ class Mapper:
 
     def view_loss(self, model: GaussianModel, kf: Keyframe) -> torch.Tensor:
         out = self._render(model, kf)
-        mask = kf.depth > 0
-        n = mask.sum().clamp_min(1)
-        l1_color = ((out.rgb - kf.rgb).abs().sum(-1) * mask).sum() / (3 * n)
-        rho = self.p.ssim_weight
-        color = (1 - rho) * l1_color + (rho * (1 - ssim(out.rgb, kf.rgb)) if rho > 0 else 0.0)
-        depth = ((out.depth - kf.depth).abs() * mask).sum() / n
-        return self.p.lambda_color * color + self.p.lambda_depth * depth
+        settings = self.render_cfg.settings
+        return mapping_loss(out.rgb, out.depth, kf.rgb, kf.depth, self.p.ssim_weight, self.p.lambda_color,
+                            self.p.lambda_depth, num_threads=settings.num_threads if settings is not None else 0)
 
     def regulariser(self, model: GaussianModel) -> torch.Tensor:
         s = model.scales

@@ -96,9 +96,15 @@ class GaussianModel:
 
     # ----- optimiser --------------------------------------------------------------------------
     def make_optimizer(self, lr: LearningRates) -> torch.optim.Adam:
-        """A fresh Adam over all parameters, one group per parameter (named, so edits find them)."""
+        """A fresh Adam over all parameters, one group per parameter (named, so edits find them).
+
+        On CPU and CUDA it is torch's fused Adam: one kernel over all tensors per step instead of
+        the per-tensor loop, the same update up to float rounding and faster (the Adam step row of
+        benchmarks/bm_mapping_step.py).
+        """
         groups = [{"params": [self.params[n]], "lr": getattr(lr, n), "name": n} for n in PARAM_NAMES]
-        self.optimizer = torch.optim.Adam(groups, eps=1e-15)
+        fused = True if self.device.type in ("cpu", "cuda") else None
+        self.optimizer = torch.optim.Adam(groups, eps=1e-15, fused=fused)
         return self.optimizer
 
     def set_requires_grad(self, flag: bool) -> None:
