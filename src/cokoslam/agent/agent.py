@@ -8,6 +8,7 @@ Nothing here reads ground truth.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import defaultdict
@@ -25,7 +26,7 @@ from cokoslam.agent.submap import Submap, finalize_submap
 from cokoslam.agent.tracker import Tracker, TrackerParams
 from cokoslam.config.schema import CokoConfig
 from cokoslam.gaussians.model import GaussianModel, LearningRates
-from cokoslam.rasterizer import RasterSettings
+from cokoslam.rasterizer import RasterSettings, resolve_device
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics, RGBDFrame
 
@@ -71,6 +72,7 @@ class Agent:
         emit: Callable[[SubmapMessage], None],
         needs_every_descriptor: bool,
         dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
     ) -> None:
         self.agent_id = agent_id
         self.run_id = run_id
@@ -84,6 +86,7 @@ class Agent:
         self.emit = emit
         self.needs_every_descriptor = needs_every_descriptor
         self.dtype = dtype
+        self.device = torch.device(device)  # of the submap's Gaussians and the keyframe images (tracker and mapper follow them)
         self.poses: list[np.ndarray] = []
         self.records: list[FrameRecord] = []
         self.submap: Submap | None = None
@@ -121,13 +124,13 @@ class Agent:
                 self._timed("finalize", self._finalize, T_wc, frame.depth)
                 if self.on_submap_finished is not None:
                     self.on_submap_finished(self)
-            self.submap = Submap(self.n_submaps, GaussianModel(dtype=self.dtype))
+            self.submap = Submap(self.n_submaps, GaussianModel(dtype=self.dtype, device=self.device))
             self.n_submaps += 1
         if decision.decision != "skip":
             kf = Keyframe(
                 frame.index,
-                torch.as_tensor(frame.rgb, dtype=self.dtype) / 255.0,
-                torch.as_tensor(frame.depth, dtype=self.dtype),
+                torch.as_tensor(frame.rgb, dtype=self.dtype, device=self.device) / 255.0,
+                torch.as_tensor(frame.depth, dtype=self.dtype, device=self.device),
                 T_wc,
                 feature,
             )
@@ -193,6 +196,12 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     from cokoslam.features.descriptors import CALIBRATED_THRESHOLDS, build_descriptor  # heavy: lazy
 
     rcfg = render_config(cfg)
+    device = resolve_device(cfg.agent.device, rcfg.backend, key="agent.device")
+    if device.type == "cuda" and rcfg.backend == "gsplat":
+        # The same renderer for CUDA tensors (resolve_device checked gsplat imports), and the
+        # Gauss-Newton tracking pass, which runs on CPU copies, can render them natively.
+        rcfg = dataclasses.replace(rcfg, backend="auto")
+    log.info("agent %d: tracking and mapping on %s", agent_id, device)
     t = cfg.tracking
     odometry = None
     if t.odometry == "open3d":
@@ -213,4 +222,4 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     if descriptor is None:
         descriptor = build_descriptor(k.descriptor)
     return Agent(agent_id, run_id, intrinsics, tracker, mapper, keyframer, descriptor, cfg.agent.transmission, rcfg, emit,
-                 needs_every_descriptor=(k.mode == "feature"))
+                 needs_every_descriptor=(k.mode == "feature"), device=device)

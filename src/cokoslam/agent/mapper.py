@@ -24,8 +24,8 @@ from scipy.spatial import cKDTree
 from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import GaussianModel, LearningRates
-from cokoslam.losses import mapping_loss
 from cokoslam.geometry.se3 import invert, transform_points
+from cokoslam.losses import mapping_loss
 from cokoslam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ class Keyframe:
     viewmat: torch.Tensor = field(init=False)  # [4, 4] world-to-camera
 
     def __post_init__(self) -> None:
-        self.viewmat = torch.as_tensor(invert(self.T_wc), dtype=self.rgb.dtype)
+        self.viewmat = torch.as_tensor(invert(self.T_wc), dtype=self.rgb.dtype, device=self.rgb.device)
 
 
 @dataclass(frozen=True)
@@ -107,20 +107,20 @@ class Mapper:
         """World points and colours [M, 3] of flat pixel indices (depth pushed slightly behind)."""
         h, w = kf.depth.shape
         v, u = np.divmod(pixels, w)
-        z = kf.depth.numpy().reshape(-1)[pixels].astype(np.float64) * self.p.seed_depth_factor
+        z = kf.depth.cpu().numpy().reshape(-1)[pixels].astype(np.float64) * self.p.seed_depth_factor
         x = (u - self.intr.cx) / self.intr.fx * z
         y = (v - self.intr.cy) / self.intr.fy * z
         cam = np.stack([x, y, z], 1)
         world = transform_points(cam, kf.T_wc)
-        colors = kf.rgb.numpy().reshape(-1, 3)[pixels]
+        colors = kf.rgb.cpu().numpy().reshape(-1, 3)[pixels]
         return world, colors
 
     def new_submap_pixels(self, kf: Keyframe) -> np.ndarray:
         """Random + gradient-weighted + edge pixels with valid depth (flat indices, unique)."""
-        depth = kf.depth.numpy()
+        depth = kf.depth.cpu().numpy()
         valid = (depth.reshape(-1) > 0)
         n_pix = valid.size
-        gray = cv2.cvtColor((kf.rgb.numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+        gray = cv2.cvtColor((kf.rgb.cpu().numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
         chosen = [self._rng.choice(n_pix, size=min(self.p.new_submap_points, n_pix), replace=False)]
         if self.p.new_submap_gradient_points > 0:
             gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
@@ -137,10 +137,10 @@ class Mapper:
     def keyframe_pixels(self, model: GaussianModel, kf: Keyframe) -> np.ndarray:
         """Pixels the submap does not explain: low alpha, or the measured surface in front of the rendered one."""
         out = self._render(model, kf)
-        alpha = out.alpha.numpy().reshape(-1)
-        gt = kf.depth.numpy().reshape(-1)
+        alpha = out.alpha.cpu().numpy().reshape(-1)
+        gt = kf.depth.cpu().numpy().reshape(-1)
         valid = gt > 0
-        rendered = out.depth.numpy().reshape(-1) / np.maximum(alpha, 1e-6)
+        rendered = out.depth.cpu().numpy().reshape(-1) / np.maximum(alpha, 1e-6)
         err = np.abs(rendered - gt)
         med = np.median(err[valid]) if valid.any() else 0.0
         behind = (rendered > gt) & (err > self.p.seed_depth_outlier_factor * med)
@@ -151,7 +151,7 @@ class Mapper:
         if len(pixels) == 0:
             return 0
         points, colors = self._backproject(kf, pixels)
-        existing = model.means.detach().numpy().astype(np.float64)
+        existing = model.means.detach().cpu().numpy().astype(np.float64)
         all_points = np.concatenate([existing, points], 0) if len(existing) else points
         k = min(4, len(all_points))
         if k > 1:
@@ -160,11 +160,11 @@ class Mapper:
         else:
             mean_sq = np.full(len(points), 1e-4)
         scale = np.sqrt(self.p.init_scale_factor * np.clip(mean_sq, 1e-7, None))
-        dtype = model.dtype
+        dtype, device = model.dtype, model.device
         model.add(
-            torch.as_tensor(points, dtype=dtype),
-            torch.as_tensor(colors, dtype=dtype),
-            torch.as_tensor(np.repeat(scale[:, None], 3, 1), dtype=dtype),
+            torch.as_tensor(points, dtype=dtype, device=device),
+            torch.as_tensor(colors, dtype=dtype, device=device),
+            torch.as_tensor(np.repeat(scale[:, None], 3, 1), dtype=dtype, device=device),
             self.p.init_opacity,
         )
         return len(points)

@@ -53,11 +53,11 @@ def encode_depth_png(depth: np.ndarray, scale: float = DEPTH_PNG_SCALE) -> bytes
 
 def anchor_point_cloud(kf: Keyframe, intr: Intrinsics) -> np.ndarray:
     """[M, 6] float32: xyz in the anchor camera frame and rgb in [0, 1] of every valid depth pixel."""
-    depth = kf.depth.numpy()
+    depth = kf.depth.cpu().numpy()
     v, u = np.nonzero(depth > 0)
     z = depth[v, u]
     xyz = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], 1)
-    rgb = kf.rgb.numpy()[v, u]
+    rgb = kf.rgb.cpu().numpy()[v, u]
     return np.concatenate([xyz, rgb], 1).astype(np.float32)
 
 
@@ -69,7 +69,7 @@ COVISIBLE_MARGIN_M = 0.05
 @torch.no_grad()
 def visible_from(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, render_cfg: RenderConfig) -> torch.Tensor:
     """[N] bool: Gaussians whose footprint lands in the image seen from T_wc (occlusion ignored)."""
-    viewmat = torch.as_tensor(invert(T_wc), dtype=model.dtype)
+    viewmat = torch.as_tensor(invert(T_wc), dtype=model.dtype, device=model.device)
     out = render_gaussians(model.means, model.quats, model.scales, model.opacities, model.colors, intr, viewmat, render_cfg)
     return out.radii > 0
 
@@ -83,10 +83,10 @@ def covisible_with(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, dep
     Why not the frustum alone (the authors' rule): it also drops what the next anchor cannot see
     (behind furniture, past its valid depth), which the next submap then never maps: measured on
     the ablation's cd cells, merged PSNR 21.9 dB against 33.5 dB for rd."""
-    inside = visible_from(model, intr, T_wc, render_cfg).numpy()
-    cam = transform_points(model.means.detach().double().numpy(), invert(T_wc))
+    inside = visible_from(model, intr, T_wc, render_cfg).cpu().numpy()
+    cam = transform_points(model.means.detach().double().cpu().numpy(), invert(T_wc))
     uv, z = project(cam, intr.K)
-    sigma = 3.0 * model.scales.detach().double().numpy().max(1)
+    sigma = 3.0 * model.scales.detach().double().cpu().numpy().max(1)
     on_surface = np.zeros(len(z), dtype=bool)
     idx = np.flatnonzero(inside & (z > 1e-3))
     if idx.size:
@@ -96,7 +96,7 @@ def covisible_with(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, dep
         idx, u, v = idx[ok], u[ok], v[ok]
         observed = depth[v, u]
         on_surface[idx] = (observed > 0) & (np.abs(z[idx] - observed) <= np.maximum(margin, sigma[idx]))
-    return torch.from_numpy(on_surface)
+    return torch.from_numpy(on_surface).to(model.device)
 
 
 def finalize_submap(
@@ -136,7 +136,7 @@ def finalize_submap(
         keyframe_ids=np.array([kf.frame_index for kf in submap.keyframes], dtype=np.int64),
         keyframe_poses=np.stack([kf.T_wc for kf in submap.keyframes]).astype(np.float64),
         keyframe_features=np.stack(features).astype(np.float32),
-        depth_png=encode_depth_png(submap.anchor.depth.numpy()) if mode == "cd" else None,
+        depth_png=encode_depth_png(submap.anchor.depth.cpu().numpy()) if mode == "cd" else None,
         depth_scale=DEPTH_PNG_SCALE,
         point_cloud=anchor_point_cloud(submap.anchor, intr) if mode == "pcd" else None,
     )

@@ -130,12 +130,12 @@ class Tracker:
     @torch.no_grad()
     def score_pose(self, model: GaussianModel, T_wc: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[float, float]:
         """(residual per unit of weight, mean weight) of the tracking loss at T_wc."""
-        dtype = model.dtype
-        viewmat = torch.as_tensor(invert(T_wc), dtype=dtype)
+        dtype, device = model.dtype, model.device
+        viewmat = torch.as_tensor(invert(T_wc), dtype=dtype, device=device)
         out = render_gaussians(model.means.detach(), model.quats.detach(), model.scales.detach(), model.opacities.detach(),
                                model.colors.detach(), self.intr, viewmat, self.render_cfg)
-        gt_rgb = torch.as_tensor(rgb, dtype=dtype) / 255.0
-        gt_depth = torch.as_tensor(depth, dtype=dtype)
+        gt_rgb = torch.as_tensor(rgb, dtype=dtype, device=device) / 255.0
+        gt_depth = torch.as_tensor(depth, dtype=dtype, device=device)
         weighted, weight = self._residual(out, gt_rgb, gt_depth, gt_depth > 0)
         total = float(weight.sum())
         if total <= 0:
@@ -159,7 +159,7 @@ class Tracker:
         means0, quats0, scales, opac, colors = model_cam
         D = pose_from_quat_trans(q, t)
         means, quats = means0 @ D[:3, :3].T + D[:3, 3], _rotate_quats(q, quats0)
-        out = render_gaussians(means, quats, scales, opac, colors, self.intr, torch.eye(4, dtype=means.dtype), self.render_cfg)
+        out = render_gaussians(means, quats, scales, opac, colors, self.intr, torch.eye(4, dtype=means.dtype, device=means.device), self.render_cfg)
         weighted, _ = self._residual(out, gt_rgb, gt_depth, depth_valid)
         return weighted.sum() / float(gt_depth.numel())
 
@@ -168,6 +168,7 @@ class Tracker:
         pass that renders and accumulates the normal equations (rasterizer/pose_gn.py); a step is
         kept only when it lowers the robust cost, else the damping grows. Returns (T_wc, initial
         cost, final cost, passes)."""
+        model = _on_cpu(model)  # the native kernel takes CPU tensors: a CPU copy of a CUDA submap
         dtype = model.dtype
         viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype)
         settings = self.render_cfg.settings if self.render_cfg.settings is not None else RasterSettings()
@@ -216,20 +217,20 @@ class Tracker:
 
     def refine(self, model: GaussianModel, T_init: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """Photometric refinement of T_init against `model`; returns (T_wc, initial loss, best loss, iterations)."""
-        dtype = model.dtype
-        viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype)
+        dtype, device = model.dtype, model.device
+        viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype, device=device)
         with torch.no_grad():
             means0, quats0 = transform_gaussians(viewmat0, model.means.detach(), model.quats.detach())
             frozen = (means0, quats0, model.scales.detach(), model.opacities.detach(), model.colors.detach())
-            visible = render_gaussians(*frozen, self.intr, torch.eye(4, dtype=dtype), self.render_cfg).radii > 0
+            visible = render_gaussians(*frozen, self.intr, torch.eye(4, dtype=dtype, device=device), self.render_cfg).radii > 0
             if not bool(visible.any()):
                 return T_init, float("nan"), float("nan"), 0
             frozen = tuple(x[visible] for x in frozen)
-        gt_rgb = torch.as_tensor(rgb, dtype=dtype) / 255.0
-        gt_depth = torch.as_tensor(depth, dtype=dtype)
+        gt_rgb = torch.as_tensor(rgb, dtype=dtype, device=device) / 255.0
+        gt_depth = torch.as_tensor(depth, dtype=dtype, device=device)
         depth_valid = gt_depth > 0
-        q = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=dtype, requires_grad=True)
-        t = torch.zeros(3, dtype=dtype, requires_grad=True)
+        q = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=dtype, device=device, requires_grad=True)
+        t = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
         opt = torch.optim.Adam([{"params": [q], "lr": self.p.lr_rotation}, {"params": [t], "lr": self.p.lr_translation}])
 
         iterations = self.p.iterations
@@ -257,7 +258,7 @@ class Tracker:
         if iterations == 0:
             return T_init, float("nan"), float("nan"), 0
         self._recent_losses.append(best[0])
-        D = pose_from_quat_trans(best[1], best[2]).detach().numpy().astype(np.float64)
+        D = pose_from_quat_trans(best[1], best[2]).detach().cpu().numpy().astype(np.float64)
         D[:3, :3] = _orthonormalise(D[:3, :3])
         T_wc = invert(D @ invert(T_init))  # in float64: viewmat0 is the float32 copy the renderer used
         return T_wc, initial, best[0], it
@@ -285,6 +286,14 @@ class Tracker:
             return TrackingResult(T_init, source, gn_initial, gn_final, gn_passes)
         T_wc, initial, final, iters = self.refine(model, T_init, frame.rgb, frame.depth)
         return TrackingResult(T_wc, source, initial, final, iters)
+
+
+def _on_cpu(model: GaussianModel) -> GaussianModel:
+    """`model` itself when it is on CPU, else a CPU copy of its parameters (no optimiser state;
+    nothing is written back): for the Gauss-Newton pass, whose native kernel is CPU-only."""
+    if model.device.type == "cpu":
+        return model
+    return GaussianModel.from_raw({name: p.detach().cpu() for name, p in model.params.items()})
 
 
 def _rotate_quats(q: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,8 @@ class AgentConfig(Section):
     transmission: Literal["rd", "cd", "pcd"] = Field(
         "rd", description="what a finished submap carries for registration: rendered depth (Gaussians only), camera depth PNG, or point cloud"
     )
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto", description="where tracking and mapping run: auto = CUDA when a GPU and gsplat are there, else CPU; cuda fails without them")
 
 
 class TrackingConfig(Section):
@@ -182,6 +183,8 @@ class MergeConfig(Section):
     refine_lr_opacities: float = Field(0.0, ge=0, description="0 = colour and position only (the paper)")
     prune_opacity: float = Field(0.005, ge=0, lt=1)
     use_keyframe_images: bool = Field(False, description="agents also send keyframe images for refinement (counted as bytes)")
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto", description="where the merged map's refinement runs: auto = CUDA when a GPU and gsplat are there, else CPU; cuda fails without them")
 
 
 class TransportConfig(Section):

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import torch
 
-from cokoslam.rasterizer._backend import available_backends, native_module, resolve_backend
+from cokoslam.rasterizer._backend import available_backends, native_module, resolve_backend, resolve_device
 from cokoslam.rasterizer._checks import check_camera, check_gaussians
 from cokoslam.rasterizer.camera import Camera
 from cokoslam.rasterizer.settings import RasterSettings, RenderOutput
 
-__all__ = ["Camera", "RasterSettings", "RenderOutput", "available_backends", "native_module", "render"]
+__all__ = ["Camera", "RasterSettings", "RenderOutput", "available_backends", "native_module", "render", "resolve_device"]
 
 
 def render(

@@ -15,6 +15,7 @@ from cokoslam.errors import BackendUnavailable
 _log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "cpu", "torch", "gsplat")
+DEVICES = ("auto", "cpu", "cuda")
 
 
 @functools.cache
@@ -76,3 +77,37 @@ def resolve_backend(backend: str, device: torch.device) -> str:
         if device.type != "cpu":
             raise ValueError(f"the cpu backend needs CPU tensors, got tensors on {device}")
     return backend
+
+
+def _cuda_missing() -> str | None:
+    """Why the CUDA path (CUDA tensors rendered by gsplat) cannot run here, or None when it can."""
+    if not torch.cuda.is_available():
+        return "torch.cuda.is_available() is False (no CUDA GPU or driver, or a CPU-only torch build)"
+    try:
+        import gsplat  # noqa: F401
+    except Exception as exc:  # ImportError, or a gsplat build that fails to load
+        first_line = (str(exc).splitlines() or [""])[0]
+        return f"gsplat does not import ({type(exc).__name__}: {first_line}; pip install coko-slam[cuda])"
+    return None
+
+
+def resolve_device(requested: str, backend: str = "auto", key: str = "agent.device") -> torch.device:
+    """The torch device for a device setting ("auto" | "cpu" | "cuda") named `key` in the config.
+
+    "auto": CUDA when torch sees a GPU and gsplat imports (unless `backend` is "cpu", whose native
+    kernels take CPU tensors only), else CPU. "cuda": CUDA, or a ValueError saying what is missing.
+    "cpu": CPU.
+    """
+    if requested not in DEVICES:
+        raise ValueError(f"{key} must be one of {DEVICES}, got {requested!r}")
+    if requested == "cpu" or (requested == "auto" and backend == "cpu"):
+        return torch.device("cpu")
+    missing = _cuda_missing()
+    if requested == "auto" and missing is not None:
+        return torch.device("cpu")
+    if missing is not None:
+        raise ValueError(f"{key} is 'cuda' but {missing}; set {key} to 'auto' or 'cpu'")
+    if backend == "cpu":
+        raise ValueError(f"{key} is 'cuda' but raster.backend is 'cpu', which takes CPU tensors only; "
+                         "set raster.backend to 'auto' or 'gsplat'")
+    return torch.device("cuda", torch.cuda.current_device())

@@ -145,6 +145,7 @@ class RefineParams:
     frustum_margin: float = 0.1  # metres of slack around each view's frustum when pre-selecting Gaussians
     eval_views: int = 16  # views for the before/after PSNR against the targets (0 = skip)
     seed: int = 0
+    device: torch.device | str = "cpu"  # where the refinement runs (merge.device); the views must be there too (refine_targets)
 
 
 @dataclass
@@ -161,9 +162,9 @@ class RefineView:
     subset: torch.Tensor | None = None  # [M] int64 indices of merged Gaussians in the widened frustum
 
 
-def _torch_params(raw: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """float32 tensor copies (never views: the optimiser updates them in place)."""
-    return {k: torch.tensor(np.asarray(v), dtype=torch.float32) for k, v in raw.items()}
+def _torch_params(raw: dict[str, np.ndarray], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """float32 tensor copies on `device` (never views: the optimiser updates them in place)."""
+    return {k: torch.tensor(np.asarray(v), dtype=torch.float32, device=device) for k, v in raw.items()}
 
 
 def _render(p: dict[str, torch.Tensor], intr: Intrinsics, viewmat: torch.Tensor, cfg: RenderConfig, subset: torch.Tensor | None = None):
@@ -180,18 +181,19 @@ def refine_targets(
     render_cfg: RenderConfig,
     target_min_alpha: float,
     progress: bool = False,
+    device: torch.device | str = "cpu",
 ) -> list[RefineView]:
-    """Each included submap's own renders at its keyframes (agent frame), computed once."""
+    """Each included submap's own renders at its keyframes (agent frame), computed once, on `device`."""
     views = []
     todo = [m for m in submaps if (m.agent_id, m.submap_id) in corrections]
     bar = tqdm(total=sum(len(m.keyframe_ids) for m in todo), desc="refine targets", unit="view", disable=not progress, dynamic_ncols=True)
     for msg in todo:
         node = (msg.agent_id, msg.submap_id)
-        p = _torch_params(msg.gaussians)
+        p = _torch_params(msg.gaussians, device)
         C = corrections[node]
         for frame_index, T_wc in zip(msg.keyframe_ids.tolist(), msg.keyframe_poses):
-            out = _render(p, msg.intrinsics, torch.as_tensor(invert(T_wc), dtype=torch.float32), render_cfg)
-            viewmat = torch.as_tensor(invert(C @ T_wc), dtype=torch.float32)
+            out = _render(p, msg.intrinsics, torch.as_tensor(invert(T_wc), dtype=torch.float32, device=device), render_cfg)
+            viewmat = torch.as_tensor(invert(C @ T_wc), dtype=torch.float32, device=device)
             views.append(RefineView(node, int(frame_index), msg.intrinsics, viewmat, out.rgb.clone(), out.depth.clone(), out.alpha >= target_min_alpha))
             bar.update()
     bar.close()
@@ -199,8 +201,8 @@ def refine_targets(
 
 
 def frustum_subset(means: np.ndarray, max_scale: np.ndarray, view: RefineView, margin: float) -> torch.Tensor:
-    """Indices of Gaussians whose centre, widened by 3 sigma + margin, may land in the view's image."""
-    cam = transform_points(means, view.viewmat.double().numpy())
+    """Indices of Gaussians whose centre, widened by 3 sigma + margin, may land in the view's image (on the view's device)."""
+    cam = transform_points(means, view.viewmat.double().cpu().numpy())
     z = cam[:, 2]
     r = 3.0 * max_scale + margin
     zc = np.maximum(z, 1e-3)
@@ -210,7 +212,7 @@ def frustum_subset(means: np.ndarray, max_scale: np.ndarray, view: RefineView, m
     ru, rv = K.fx * r / zc, K.fy * r / zc
     ok = (z + r > 0.01) & (u + ru >= -0.5) & (u - ru <= K.width - 0.5) & (v + rv >= -0.5) & (v - rv <= K.height - 0.5)
     ok |= np.abs(z) <= r  # straddling the camera plane: the footprint test above is meaningless, keep them
-    return torch.from_numpy(np.flatnonzero(ok))
+    return torch.from_numpy(np.flatnonzero(ok)).to(view.viewmat.device)
 
 
 def carve_free_space(gaussians: dict[str, np.ndarray], source: np.ndarray, included: list[NodeId], views: list[RefineView],
@@ -239,7 +241,7 @@ def carve_free_space(gaussians: dict[str, np.ndarray], source: np.ndarray, inclu
     for view in views:
         own = node_index.get(view.node)
         K = view.intrinsics
-        uv, z = project(transform_points(means, view.viewmat.double().numpy()), K.K)
+        uv, z = project(transform_points(means, view.viewmat.double().cpu().numpy()), K.K)
         in_front = z > 1e-3
         pix = np.full((len(z), 2), -1, dtype=np.int64)  # nearest pixel centre; -1 = behind the camera
         pix[in_front] = np.floor(uv[in_front] + 0.5).astype(np.int64)
@@ -249,8 +251,8 @@ def carve_free_space(gaussians: dict[str, np.ndarray], source: np.ndarray, inclu
         idx = np.flatnonzero(inside)
         if idx.size == 0:
             continue
-        mask = view.mask.numpy()[v[idx], u[idx]]
-        surface = view.depth.double().numpy()[v[idx], u[idx]]
+        mask = view.mask.cpu().numpy()[v[idx], u[idx]]
+        surface = view.depth.double().cpu().numpy()[v[idx], u[idx]]
         margin = np.maximum(margin_m, relative_margin * surface)
         if dedupe_later:
             floating = mask & (z[idx] - sigma[idx] < surface + margin)
@@ -274,7 +276,7 @@ def target_psnr(raw: dict[str, np.ndarray], views: list[RefineView], render_cfg:
     """Mean PSNR of the model against the targets on the targets' masks (the refinement's own objective)."""
     if not views:
         return float("nan")
-    p = _torch_params(raw)
+    p = _torch_params(raw, views[0].viewmat.device)
     vals = []
     for v in views:
         out = _render(p, v.intrinsics, v.viewmat, render_cfg)
@@ -315,7 +317,7 @@ def refine(
         eval_views = [views[i] for i in idx]
     before = target_psnr(gaussians, eval_views, render_cfg) if eval_views else None
 
-    p = _torch_params(gaussians)
+    p = _torch_params(gaussians, params.device)
     n = len(p["means"])
     last = float("nan")
     if params.iterations > 0 and views and n > 0:
@@ -346,7 +348,7 @@ def refine(
                 bar.set_postfix(loss=f"{last:.4f}")
         for v in views:
             v.subset = None
-    out = {k: t.detach().numpy().astype(np.float32).copy() for k, t in p.items()}
+    out = {k: t.detach().cpu().numpy().astype(np.float32).copy() for k, t in p.items()}
     logit_min = float(np.log(params.prune_opacity / (1 - params.prune_opacity))) if params.prune_opacity > 0 else -np.inf
     keep = out["opacity_logits"] >= logit_min
     pruned = int((~keep).sum())

@@ -37,6 +37,7 @@ import numpy as np
 
 from cokoslam.agent.rendering import RenderConfig
 from cokoslam.gaussians.ply import write_ply
+from cokoslam.rasterizer import resolve_device
 from cokoslam.server.clouds import submap_colored_cloud, voxel_downsample
 from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
 from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
@@ -105,7 +106,7 @@ def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | 
     graph = PoseGraphParams(g.robust_kernel, g.kernel_scale, g.odometry_sigma_rot, g.odometry_sigma_trans, g.max_iterations)
     iterations = m.refine_iterations if refine_iterations is None else refine_iterations
     ref = RefineParams(iterations=iterations, lr_means=m.refine_lr_means, lr_colors=m.refine_lr_colors, prune_opacity=m.prune_opacity,
-                       lr_opacity=m.refine_lr_opacities, seed=cfg.seed)
+                       lr_opacity=m.refine_lr_opacities, seed=cfg.seed, device=resolve_device(m.device, cfg.raster.backend, key="merge.device"))
     return ServerParams(loop, reg, r.rd_min_alpha, graph, m.min_opacity, ref, cloud_views=r.rd_views if cloud_views is None else cloud_views,
                         use_colors=r.color_check, rd_normalize_depth=r.rd_normalize_depth, registration_method=r.method,
                         carve_margin_m=m.carve_margin, carve_relative_margin=m.carve_relative_margin, carve_dedupe=m.carve_dedupe)
@@ -335,7 +336,8 @@ class ServerPipeline:
             g = merged.gaussians
 
             t0 = time.perf_counter()
-            views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress)
+            views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress,
+                                   device=self.p.refine.device)
             carved = 0
             if self.p.carve_margin_m > 0:
                 keep = carve_free_space(g, merged.source, merged.included, views, self.p.carve_margin_m, self.p.carve_relative_margin,
