@@ -1,14 +1,14 @@
-"""Agent throughput benchmark: frames per second and seconds per stage of one agent, on one core.
+"""Agent throughput benchmark: frames per second, seconds per frame by stage, ATE and keyframe PSNR.
 
-Runs one agent of a synthetic scene (made with `coko synth` into a cache folder if missing) with
-the CPU default config (`synthetic`) and, in the same run, the MAGiC-SLAM-like baseline keyframing
-(every 5th frame, a new submap every 50 frames, no compaction) for a ratio. Torch and OpenMP are
-limited to one thread (the target is 2 frames per second on one core). Prints a table and the
-machine.
+Runs agent 0 of the demo scene (made with `coko synth` into a cache folder if missing), every frame,
+with the CPU default config (`synthetic`) and, in the same run, the previous CPU default (every
+frame mapped at 160x120, 30 Adam tracking steps from Open3D odometry) for a ratio. Torch and OpenMP
+are limited to one thread (`--threads` to change). Prints a table and the machine.
 
 Usage:
     .venv/bin/python benchmarks/bm_agent.py                 # 120 frames of agent 0
     .venv/bin/python benchmarks/bm_agent.py --frames 300 --json
+    .venv/bin/python benchmarks/bm_agent.py --variants new  # only the current default
 """
 
 from __future__ import annotations
@@ -21,8 +21,24 @@ import sys
 import tempfile
 from pathlib import Path
 
+# The previous CPU default (before Gauss-Newton tracking and 320x240 mapping), as overrides of today's
+# `synthetic` config: what BENCHMARKS.md measured at 1.10 frames/s (every 3rd frame) before.
+PREVIOUS_DEFAULT = [
+    "dataset.resize=[160,120]",
+    "tracking.iterations=30", "tracking.lr_rotation=0.001", "tracking.lr_translation=0.005",
+    "tracking.gn_iterations=0", "tracking.odometry=open3d", "tracking.select_init=true",
+    "mapping.iterations=30", "mapping.new_submap_iterations=300", "mapping.new_submap_points=4000",
+    "mapping.new_submap_gradient_points=400", "mapping.keyframes_per_iteration=3",
+    "compaction.finalize_iterations=300",
+]
 
-def machine() -> str:
+VARIANTS = {
+    "new": ("CPU default (synthetic)", []),
+    "previous": ("previous CPU default (160x120, Adam tracking)", PREVIOUS_DEFAULT),
+}
+
+
+def machine(threads: int) -> str:
     model = "unknown CPU"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -33,50 +49,67 @@ def machine() -> str:
         pass
     import torch
 
-    return f"{model}, {os.cpu_count()} cores, 1 thread used, torch {torch.__version__}, Python {platform.python_version()}"
+    return f"{model}, {os.cpu_count()} cores, {threads} thread(s) used, torch {torch.__version__}, Python {platform.python_version()}"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--agent", type=int, default=0)
     ap.add_argument("--scene", type=Path, default=Path(".cache/bench_scene"))
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--variants", default="new,previous", help="comma-separated: " + ", ".join(VARIANTS))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override for every variant")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["OMP_NUM_THREADS"] = str(args.threads)
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
+    from cokoslam.agent.agent import render_config
     from cokoslam.agent.run import run_agent
     from cokoslam.config import load_config
     from cokoslam.datasets import load_dataset
+    from cokoslam.evaluation.agent_eval import submap_render_metrics, trajectory_ate_cm
     from cokoslam.synth import generate_dataset, matches_manifest
 
     if not matches_manifest(args.scene, agents=2, frames=300, width=320, height=240, seed=0, depth_noise=False):
         generate_dataset(args.scene, agents=2, frames=300, width=320, height=240, seed=0, progress=False)
-    variants = {
-        "coko (feature KF + compaction)": [],
-        "baseline (every 5th, no compaction)": ["keyframing.mode=every_n", "compaction.enabled=false"],
-    }
     rows = []
-    for name, overrides in variants.items():
-        cfg = load_config("synthetic", [f"dataset.path={args.scene}", f"dataset.frame_limit={args.frames}", "raster.num_threads=1", *overrides])
-        seq = load_dataset(cfg.dataset.kind, args.scene, resize=cfg.dataset.resize, frame_limit=args.frames).agents[0]
+    for key in args.variants.split(","):
+        name, overrides = VARIANTS[key.strip()]
+        cfg = load_config("synthetic", [f"dataset.path={args.scene}", f"dataset.frame_limit={args.frames}", f"raster.num_threads={args.threads}",
+                                        *overrides, *args.set])
+        seq = load_dataset(cfg.dataset.kind, args.scene, resize=cfg.dataset.resize, stride=cfg.dataset.stride,
+                           frame_limit=args.frames).agents[args.agent]
         with tempfile.TemporaryDirectory() as tmp:
-            result, agent, writer = run_agent(cfg, seq, 0, Path(tmp), "bench", progress=False)
-        stages = {k: v["seconds"] for k, v in agent.timer.as_dict().items()}
-        rows.append({"variant": name, "frames": result.frames, "keyframes": result.keyframes, "seconds": round(result.seconds, 2),
-                     "fps": round(result.frames / result.seconds, 3), "stages_s": stages})
+            result, agent, writer = run_agent(cfg, seq, args.agent, Path(tmp), "bench", progress=False)
+            render = submap_render_metrics(writer.messages, seq, render_config(cfg)).to_dict()
+        stages = {k: v["seconds"] / result.frames for k, v in agent.timer.as_dict().items()}
+        w, h = seq.intrinsics.width, seq.intrinsics.height
+        rows.append({"variant": name, "mapping_size": f"{w}x{h}", "stride": cfg.dataset.stride, "frames": result.frames,
+                     "keyframes": result.keyframes, "submaps": result.submaps, "gaussians_sent": result.gaussians_sent,
+                     "seconds": round(result.seconds, 2), "fps": round(result.frames / result.seconds, 3),
+                     "ate_cm": trajectory_ate_cm(agent.poses, seq), "keyframe_psnr": render.get("psnr"), "s_per_frame": stages})
     if args.json:
-        print(json.dumps({"machine": machine(), "rows": rows}, indent=2))
+        print(json.dumps({"machine": machine(args.threads), "rows": rows}, indent=2))
         return 0
-    print(f"machine: {machine()}")
-    stages = sorted({s for r in rows for s in r["stages_s"]})
-    print("| variant | frames | keyframes | total s | fps | " + " | ".join(f"{s} s" for s in stages) + " |")
-    print("|---|---|---|---|---|" + "---|" * len(stages))
+    print(f"machine: {machine(args.threads)}")
+    print(f"agent {args.agent} of {args.scene}, {args.frames} frames\n")
+    stages = sorted({s for r in rows for s in r["s_per_frame"]})
+    print("| variant | mapped at | frames | keyframes | Gaussians sent | frames/s | ATE [cm] | keyframe PSNR [dB] | "
+          + " | ".join(f"{s} [s/frame]" for s in stages) + " |")
+    print("|---|---|---|---|---|---|---|---|" + "---|" * len(stages))
     for r in rows:
-        print(f"| {r['variant']} | {r['frames']} | {r['keyframes']} | {r['seconds']} | {r['fps']} | "
-              + " | ".join(f"{r['stages_s'].get(s, 0):.2f}" for s in stages) + " |")
-    print(f"\nfps ratio coko / baseline: {rows[0]['fps'] / rows[1]['fps']:.2f}")
+        print(f"| {r['variant']} | {r['mapping_size']} | {r['frames']} | {r['keyframes']} | {r['gaussians_sent']:,} | {r['fps']:.2f} | "
+              f"{r['ate_cm']:.2f} | {r['keyframe_psnr']:.2f} | " + " | ".join(f"{r['s_per_frame'].get(s, 0):.3f}" for s in stages) + " |")
+    if len(rows) > 1:
+        base = rows[-1]
+        for r in rows[:-1]:
+            print(f"\nframes/s {r['variant']} / {base['variant']}: {r['fps'] / base['fps']:.2f}x")
+            for s in stages:
+                if base["s_per_frame"].get(s) and r["s_per_frame"].get(s):
+                    print(f"  {s}: {base['s_per_frame'][s] / r['s_per_frame'][s]:.2f}x faster")
     return 0
 
 

@@ -169,10 +169,7 @@ def run_demo(agents: int = 2, frames: int = 300, out: Path = Path("runs/demo-2a"
     from cokoslam.config import load_config
 
     scene = demo_scene(agents, frames, progress)
-    # A budget so the demo stays within 5 minutes on a 2-core laptop (BENCHMARKS.md): every 3rd frame
-    # (~5.7 cm, ~1.8 deg apart: the same paths, overlap and loops), 200 instead of 300 steps of the
-    # once-per-submap compaction (on one submap: 34.8 vs 35.3 dB), 25 instead of 30 tracking steps
-    # and 450 instead of 600 refinement steps. `--set dataset.stride=1 ...` restores any of them.
-    budget = ["dataset.stride=3", "compaction.finalize_iterations=200", "tracking.iterations=25", "merge.refine_iterations=450"]
-    cfg = load_config("synthetic", [f"dataset.path={scene}", *budget, *(overrides or [])])
+    # The CPU default's protocol as it is (every frame, mapped at 320x240, configs/synthetic.yaml);
+    # `--set key=value` overrides any of it.
+    cfg = load_config("synthetic", [f"dataset.path={scene}", *(overrides or [])])
     return run_and_evaluate(cfg, out, progress=progress)

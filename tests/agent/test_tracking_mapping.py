@@ -58,13 +58,13 @@ def test_tracking_recovers_the_camera_motion(tiny_seq):
 
 def test_gauss_newton_tracking_recovers_a_perturbed_pose(tiny_seq):
     """Levenberg-Marquardt on the native normal equations (what the agent runs from its motion
-    prediction): from 0.95 cm / 0.31 deg off frame 4's true pose, measured 0.28 cm / 0.07 deg after
-    8 passes; bounds at about twice that. (From frame 0's pose, 6 cm away, GN creeps: it is a local
-    method, the agent starts it from constant velocity.)"""
+    prediction), on every pixel of the 96x72 frame: from 0.95 cm / 0.31 deg off frame 4's true
+    pose, measured 0.28 cm / 0.07 deg after 8 passes; bounds at about twice that. (From frame 0's
+    pose, 6 cm away, GN creeps: it is a local method, the agent starts it from odometry.)"""
     from cokoslam.rasterizer.pose_gn import left_perturbation
 
     _, _, model, _, _ = mapped_first_frame(tiny_seq)
-    cfg = load_config("synthetic", ["dataset.resize=null", "tracking.iterations=0", "tracking.gn_iterations=8"])
+    cfg = load_config("synthetic", ["dataset.resize=null", "tracking.iterations=0", "tracking.gn_iterations=8", "tracking.gn_pixel_step=1"])
     tracker = Tracker(tracker_params(cfg), tiny_seq.intrinsics, None, render_config(cfg))
     frame, gt = tiny_seq[4], tiny_seq.gt_poses[4]
     start = gt @ left_perturbation(np.array([0.007, -0.005, 0.004, 0.004, -0.003, 0.002]))

@@ -106,7 +106,7 @@ def test_shipped_configs_load_and_round_trip(tmp_path):
         assert again == cfg
         assert load_config(tmp_path / f"{name}.yaml") == cfg
     assert load_config("aria_multiagent").tracking.iterations == 200
-    assert load_config("synthetic").dataset.resize == (160, 120)
+    assert load_config("synthetic").dataset.resize == (320, 240)
 
 
 def test_unknown_config_name_lists_shipped():

@@ -174,7 +174,7 @@ def tracker_params(cfg: CokoConfig) -> TrackerParams:
     return TrackerParams(t.iterations, t.w_color, t.lr_rotation, t.lr_translation, t.init_error_ratio, t.extra_iterations_factor,
                          t.filter_outlier_depth, t.outlier_depth_factor, t.alpha_power, t.mask_invalid_depth,
                          t.converge_tol, t.converge_patience, t.select_init, t.second_odometry_gate,
-                         t.gn_iterations, t.gn_pixel_step, t.gn_huber_color, t.gn_huber_depth, t.gn_depth_outlier,
+                         t.gn_iterations, t.gn_pixel_step, t.gn_fine_iterations, t.gn_huber_color, t.gn_huber_depth, t.gn_depth_outlier,
                          t.gn_min_step)
 
 

@@ -26,6 +26,7 @@ not change), and the loop stops early once the best loss has improved by less th
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ from cokoslam.geometry.se3 import invert
 from cokoslam.geometry.torch_ops import pose_from_quat_trans, quat_multiply, transform_gaussians
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.rasterizer import Camera, RasterSettings
-from cokoslam.rasterizer.pose_gn import PoseGNWeights, left_perturbation, pose_normal_equations
+from cokoslam.rasterizer.pose_gn import PoseGNWeights, left_perturbation, pose_normal_equations, projected_radii
 from cokoslam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,7 @@ class TrackerParams:
     second_odometry_gate: float = 0.02  # metres between the first odometry and constant velocity
     gn_iterations: int = 0  # Levenberg-Marquardt steps on the pose (native normal equations), before the photometric steps
     gn_pixel_step: int = 1  # every k-th row and column in those steps
+    gn_fine_iterations: int = 0  # then steps on every (k / 2)-th row and column
     gn_huber_color: float = 0.01
     gn_huber_depth: float = 0.01  # metres
     gn_depth_outlier: float = 0.1  # metres: depth residuals above this are ignored
@@ -166,54 +168,74 @@ class Tracker:
     def refine_gauss_newton(self, model: GaussianModel, T_init: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """Levenberg-Marquardt on the camera pose against the frozen submap: each step is one native
         pass that renders and accumulates the normal equations (rasterizer/pose_gn.py); a step is
-        kept only when it lowers the robust cost, else the damping grows. Returns (T_wc, initial
-        cost, final cost, passes)."""
+        kept only when it lowers the robust cost, else the damping grows. Coarse to fine: up to
+        `gn_iterations` steps on every gn_pixel_step-th row and column, then `gn_fine_iterations`
+        on every (gn_pixel_step / 2)-th (costs on the two pixel sets are not compared: the fine
+        phase starts with a pass of its own). The passes bin into 8x8 tiles:
+        the kernel walks, per sampled pixel, its tile row's entries, so smaller tiles mean fewer
+        entries that miss it. Returns (T_wc, initial cost,
+        final cost, passes)."""
         model = _on_cpu(model)  # the native kernel takes CPU tensors: a CPU copy of a CUDA submap
         dtype = model.dtype
         viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype)
         settings = self.render_cfg.settings if self.render_cfg.settings is not None else RasterSettings()
+        gn_settings = dataclasses.replace(settings, tile_size=8)
         with torch.no_grad():
             means0, quats0 = transform_gaussians(viewmat0, model.means.detach(), model.quats.detach())
-            identity = torch.eye(4, dtype=dtype)
-            cam = Camera(viewmat=identity, fx=self.intr.fx, fy=self.intr.fy, cx=self.intr.cx, cy=self.intr.cy,
-                         width=self.intr.width, height=self.intr.height)
-            frozen = (means0, quats0, model.scales.detach(), model.opacities.detach(), model.colors.detach())
-            visible = render_gaussians(*frozen, self.intr, identity, self.render_cfg).radii > 0
-            if not bool(visible.any()):
-                return T_init, float("nan"), float("nan"), 0
-            means0, quats0, scales, opac, colors = (x[visible] for x in frozen)
+        scales, opac, colors = model.scales.detach(), model.opacities.detach(), model.colors.detach()
+        cam = Camera(viewmat=torch.eye(4, dtype=dtype), fx=self.intr.fx, fy=self.intr.fy, cx=self.intr.cx, cy=self.intr.cy,
+                     width=self.intr.width, height=self.intr.height)
+        # Gaussians that miss the image from the start stay out (the correction is millimetres).
+        visible = projected_radii(means0, quats0, scales, cam, settings) > 0
+        if not bool(visible.any()):
+            return T_init, float("nan"), float("nan"), 0
+        means0, quats0, scales, opac, colors = (x[visible] for x in (means0, quats0, scales, opac, colors))
         gt_rgb = torch.as_tensor(rgb, dtype=dtype) / 255.0
         gt_depth = torch.as_tensor(depth, dtype=dtype)
-        weights = PoseGNWeights(w_color=self.p.w_color, huber_color=self.p.gn_huber_color, huber_depth=self.p.gn_huber_depth,
-                                depth_outlier=self.p.gn_depth_outlier, alpha_power=self.p.alpha_power,
-                                color_needs_depth=self.p.mask_invalid_depth, pixel_step=self.p.gn_pixel_step)
-        def equations(D: np.ndarray):
+
+        def weights(step: int) -> PoseGNWeights:
+            return PoseGNWeights(w_color=self.p.w_color, huber_color=self.p.gn_huber_color, huber_depth=self.p.gn_huber_depth,
+                                 depth_outlier=self.p.gn_depth_outlier, alpha_power=self.p.alpha_power,
+                                 color_needs_depth=self.p.mask_invalid_depth, pixel_step=step)
+
+        def equations(D: np.ndarray, w: PoseGNWeights):
             Dt = torch.as_tensor(D, dtype=dtype)
             means = means0 @ Dt[:3, :3].T + Dt[:3, 3]
-            return pose_normal_equations(means, quats0, scales, opac, colors, cam, settings, gt_rgb, gt_depth, weights)
+            return pose_normal_equations(means, quats0, scales, opac, colors, cam, gn_settings, gt_rgb, gt_depth, w)
 
         D = np.eye(4)
-        ne = equations(D)
-        initial, passes, damping = ne.cost, 1, 1e-4
-        for _ in range(self.p.gn_iterations):
-            if ne.count < 6:
-                break
-            H = ne.H + damping * np.diag(np.diag(ne.H) + 1e-12)
-            try:
-                step = np.linalg.solve(H, -ne.g)
-            except np.linalg.LinAlgError:
-                break
-            D_new = left_perturbation(step) @ D
-            ne_new = equations(D_new)
+        passes, initial, final = 0, float("nan"), float("nan")
+        for pixel_step, steps in ((self.p.gn_pixel_step, self.p.gn_iterations), (max(1, self.p.gn_pixel_step // 2), self.p.gn_fine_iterations)):
+            if steps <= 0:
+                continue
+            w = weights(pixel_step)
+            ne = equations(D, w)
             passes += 1
-            if ne_new.cost <= ne.cost:
-                D, ne, damping = D_new, ne_new, max(damping / 4, 1e-7)
-                if np.abs(step).max() < self.p.gn_min_step:
+            if passes == 1:
+                initial = ne.cost
+            damping = 1e-4
+            for _ in range(steps):
+                if ne.count < 6:
                     break
-            else:
-                damping *= 8
+                H = ne.H + damping * np.diag(np.diag(ne.H) + 1e-12)
+                try:
+                    step = np.linalg.solve(H, -ne.g)
+                except np.linalg.LinAlgError:
+                    break
+                D_new = left_perturbation(step) @ D
+                ne_new = equations(D_new, w)
+                passes += 1
+                if ne_new.cost <= ne.cost:
+                    D, ne, damping = D_new, ne_new, max(damping / 4, 1e-7)
+                    if np.abs(step).max() < self.p.gn_min_step:
+                        break
+                else:
+                    damping *= 8
+            final = ne.cost
+        if passes == 0 or not np.isfinite(initial):
+            return T_init, float("nan"), float("nan"), passes
         D[:3, :3] = _orthonormalise(D[:3, :3])
-        return invert(D @ invert(T_init)), initial, ne.cost, passes
+        return invert(D @ invert(T_init)), initial, final, passes
 
     def refine(self, model: GaussianModel, T_init: np.ndarray, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """Photometric refinement of T_init against `model`; returns (T_wc, initial loss, best loss, iterations)."""
@@ -272,7 +294,9 @@ class Tracker:
 
     def _track(self, model: GaussianModel, poses: list[np.ndarray], prev_frame, frame) -> TrackingResult:
         candidates = self.candidate_poses(poses, prev_frame, frame)
-        if self.p.select_init:
+        if self.p.select_init and len(candidates) > 1 and _agree(candidates, self.p.second_odometry_gate):
+            T_init, source = candidates[0]  # within the gate: either start converges to the same pose
+        elif self.p.select_init:
             T_init, source = self.select_initial_pose(model, candidates, frame.rgb, frame.depth)
         else:
             T_init, source = candidates[0]
@@ -286,6 +310,12 @@ class Tracker:
             return TrackingResult(T_init, source, gn_initial, gn_final, gn_passes)
         T_wc, initial, final, iters = self.refine(model, T_init, frame.rgb, frame.depth)
         return TrackingResult(T_wc, source, initial, final, iters)
+
+
+def _agree(candidates: list[tuple[np.ndarray, str]], gate: float) -> bool:
+    """All candidate positions within `gate` metres of the first's."""
+    first = candidates[0][0][:3, 3]
+    return all(np.linalg.norm(T[:3, 3] - first) <= gate for T, _ in candidates[1:])
 
 
 def _on_cpu(model: GaussianModel) -> GaussianModel:

@@ -61,6 +61,7 @@ class TrackingConfig(Section):
     converge_patience: int = Field(5, ge=1)
     gn_iterations: int = Field(0, ge=0, description="Levenberg-Marquardt steps on the pose before the photometric steps, each one native pass accumulating the normal equations of the robust tracking residual (rasterizer/pose_gn.py; 0 = off, the reference)")
     gn_pixel_step: int = Field(1, ge=1, description="Gauss-Newton: use every k-th row and column")
+    gn_fine_iterations: int = Field(0, ge=0, description="Gauss-Newton: then this many steps on every (k/2)-th row and column")
     gn_huber_color: float = Field(0.01, gt=0, description="Gauss-Newton: Huber threshold of the colour residual (colour in [0, 1])")
     gn_huber_depth: float = Field(0.01, gt=0, description="Gauss-Newton: Huber threshold of the depth residual (metres)")
     gn_depth_outlier: float = Field(0.1, gt=0, description="Gauss-Newton: depth residuals above this (metres) are ignored")

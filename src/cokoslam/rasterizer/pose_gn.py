@@ -103,6 +103,21 @@ def pose_normal_equations(
     return NormalEquations(np.asarray(H).reshape(6, 6), np.asarray(g), float(cost), int(count))
 
 
+def projected_radii(means_cam: torch.Tensor, quats_cam: torch.Tensor, scales: torch.Tensor, camera: Camera,
+                    settings: RasterSettings) -> torch.Tensor:
+    """[N] int32 footprint radii from the native projection alone (0 = culled): which Gaussians can
+    reach the image, for a tracker that drops the others once before its passes."""
+    from cokoslam.rasterizer._cpu import _native_params
+
+    cam, _ = _native_params(camera, settings)
+    n, dtype = means_cam.shape[0], means_cam.dtype
+    means2d, conics, depths = torch.empty(n, 2, dtype=dtype), torch.empty(n, 3, dtype=dtype), torch.empty(n, dtype=dtype)
+    radii = torch.empty(n, dtype=torch.int32)
+    native_module()._project(means_cam.detach().contiguous(), quats_cam.detach().contiguous(), scales.detach().contiguous(), cam,
+                             settings.eps2d, means2d, conics, depths, radii, settings.num_threads)
+    return radii
+
+
 def _huber_weight(r: torch.Tensor, h: float) -> torch.Tensor:
     return 1.0 / torch.clamp(r.abs(), min=h)
 
