@@ -16,10 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine  # noqa: E402
 
 # The previous CPU default (before Gauss-Newton tracking and 320x240 mapping), as overrides of today's
 # `synthetic` config: what BENCHMARKS.md measured at 1.10 frames/s (every 3rd frame) before.
@@ -36,20 +38,6 @@ VARIANTS = {
     "new": ("CPU default (synthetic)", []),
     "previous": ("previous CPU default (160x120, Adam tracking)", PREVIOUS_DEFAULT),
 }
-
-
-def machine(threads: int) -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import torch
-
-    return f"{model}, {os.cpu_count()} cores, {threads} thread(s) used, torch {torch.__version__}, Python {platform.python_version()}"
 
 
 def main() -> int:

@@ -3,8 +3,8 @@ one photometric Adam step (render forward + backward to the camera-frame means),
 
 Scene: `make_room_scene` (the rasterizer benchmark's room, rasterizer/benchmark.py), camera-frame
 Gaussians, targets = the scene's own render. Each row: best and median of `--repeats` calls after
-one warm-up, in ms. The agent runs its Gauss-Newton passes on every 2nd row and column
-(`tracking.gn_pixel_step=2`), so that column is the one to compare with an Adam step.
+one warm-up, in ms. The CPU default runs its Gauss-Newton passes on every 4th row and column
+(`tracking.gn_pixel_step=4`), so that column is the one to compare with an Adam step.
 
 Usage:
     .venv/bin/python benchmarks/bm_tracking.py            # 1 thread
@@ -16,27 +16,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine  # noqa: E402
+
 CASES = ((10_000, 160, 120), (30_000, 320, 240), (50_000, 320, 240), (50_000, 640, 480))
-
-
-def machine(threads: int) -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import torch
-
-    return f"{model}, {os.cpu_count()} cores, {threads} thread(s), torch {torch.__version__}, Python {platform.python_version()}"
 
 
 def main() -> int:
@@ -80,7 +68,7 @@ def main() -> int:
             loss.backward()
 
         row = {"gaussians": n, "image": f"{w}x{h}", "adam_step_ms": timed(adam_step)}
-        for step in (1, 2):
+        for step in (1, 2, 4):
             weights = PoseGNWeights(pixel_step=step)
             row[f"gn_pass_step{step}_ms"] = timed(lambda: pose_normal_equations(mc, qc, scales, opac, colors, ident, settings,
                                                                                  gt_rgb, gt_depth, weights))
@@ -89,12 +77,12 @@ def main() -> int:
         print(json.dumps({"machine": machine(args.threads), "rows": rows}, indent=2))
         return 0
     print(f"machine: {machine(args.threads)}\nms, best (median) of {args.repeats}\n")
-    print("| Gaussians | image | Adam step (fwd+bwd) | GN pass, every pixel | GN pass, every 2nd row/column | GN step 2 / Adam step |")
-    print("|---|---|---|---|---|---|")
+    print("| Gaussians | image | Adam step (fwd+bwd) | GN pass, every pixel | every 2nd row/column | every 4th | every 4th / Adam step |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
-        a, g1, g2 = r["adam_step_ms"], r["gn_pass_step1_ms"], r["gn_pass_step2_ms"]
+        a, g1, g2, g4 = r["adam_step_ms"], r["gn_pass_step1_ms"], r["gn_pass_step2_ms"], r["gn_pass_step4_ms"]
         print(f"| {r['gaussians']:,} | {r['image']} | {a[0]:.1f} ({a[1]:.1f}) | {g1[0]:.1f} ({g1[1]:.1f}) | {g2[0]:.1f} ({g2[1]:.1f}) | "
-              f"{g2[0] / a[0]:.2f} |")
+              f"{g4[0]:.1f} ({g4[1]:.1f}) | {g4[0] / a[0]:.2f} |")
     return 0
 
 
