@@ -2,9 +2,10 @@
 # and resolution (every frame processed, mapped at 320x240) with an optimisation budget a 2-core
 # laptop can run (DESIGN §9). What still differs from the reference (replica_multiagent) and why:
 # - tracking: Levenberg-Marquardt on the pose (up to 6 steps, each a native pass over every 4th row and column,
-#   rasterizer/pose_gn.py) from Open3D odometry with 20/10/5 instead of 500/500/500 iterations per
-#   scale, instead of 60 Adam steps: the same loss minimised at about a tenth of the cost
-#   (BENCHMARKS.md, "Agent throughput");
+#   rasterizer/pose_gn.py) from Open3D odometry with at most 100/60/30 instead of 500/500/500
+#   iterations per scale, instead of 60 Adam steps: a robust (Huber) version of the same loss at a
+#   quarter of the previous default's tracking time (BENCHMARKS.md, "The agent at the paper's
+#   protocol"); 20/10/5 odometry iterations lost agent 1 of a stride-3 run (ATE 12.4 cm vs 1.0);
 # - mapping: 15 instead of 50 iterations per keyframe and 150 instead of 1000 for a new submap,
 #   each step rendering the current keyframe and 1 random other instead of all of the submap's
 #   keyframes; seeding 16000 + 1600 pixels instead of 60000 + 5000 (the same fraction of the image
@@ -24,7 +25,7 @@ tracking:
   lr_translation: 0.005
   gn_iterations: 6
   gn_pixel_step: 4
-  odometry_iterations: [20, 10, 5]
+  odometry_iterations: [100, 60, 30]
 mapping:
   iterations: 15
   new_submap_iterations: 150
