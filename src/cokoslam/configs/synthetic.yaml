@@ -1,6 +1,6 @@
-# The CPU default (`coko demo`, `coko synth` data, 320x240 frames): the paper's protocol in frames
-# and resolution (every frame processed, mapped at 320x240) with an optimisation budget a 2-core
-# laptop can run (DESIGN §9). What still differs from the reference (replica_multiagent) and why:
+# The CPU default (`coko demo`, `coko synth` data, 320x240 frames): every frame processed, as in
+# the paper, mapped at 320x240 (the paper: Replica at 1200x680), with an optimisation budget a
+# 2-core laptop can run (DESIGN §9). What still differs from the reference (replica_multiagent) and why:
 # - tracking: Levenberg-Marquardt on the pose (up to 6 steps, each a native pass over every 4th row and column,
 #   rasterizer/pose_gn.py) from Open3D odometry with at most 100/60/30 instead of 500/500/500
 #   iterations per scale, instead of 60 Adam steps: a robust (Huber) version of the same loss at a
