@@ -11,6 +11,7 @@ max(1, cores // agents) OpenMP/torch threads.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 import subprocess
@@ -21,10 +22,14 @@ from pathlib import Path
 
 from cokoslam.config.schema import CokoConfig
 from cokoslam.errors import CokoError
+from cokoslam.evaluation.ablation import MODES
+from cokoslam.fileio import write_atomic
 
 
 class LaunchError(CokoError):
     """A server or agent process failed."""
+
+log = logging.getLogger(__name__)
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -173,3 +178,64 @@ def run_demo(agents: int = 2, frames: int = 300, out: Path = Path("runs/demo-2a"
     # `--set key=value` overrides any of it.
     cfg = load_config("synthetic", [f"dataset.path={scene}", *(overrides or [])])
     return run_and_evaluate(cfg, out, progress=progress)
+
+
+def run_agents_locally(cfg: CokoConfig, out_dir: Path, progress: bool = True) -> list[dict]:
+    """Run the configured agents one after another in this process; evaluate each against its
+    ground truth (offline, after the run) and write agent_<id>/eval.json. Returns summary rows."""
+    from cokoslam.agent.agent import render_config
+    from cokoslam.agent.run import load_configured_dataset, run_agent
+    from cokoslam.config.loader import dump_config
+    from cokoslam.evaluation.agent_eval import submap_render_metrics, trajectory_ate_cm
+
+    ds = load_configured_dataset(cfg)
+    ids = cfg.agents if cfg.agents is not None else sorted(ds.agents)
+    missing = [i for i in ids if i not in ds.agents]
+    if missing:
+        raise ValueError(f"agents {missing} not in the dataset (it has {sorted(ds.agents)})")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out_dir / "config.yaml")
+    run_id = out_dir.name
+    rows = []
+    for agent_id in ids:
+        seq = ds.agents[agent_id]
+        result, agent, writer = run_agent(cfg, seq, agent_id, out_dir, run_id, progress=progress)
+        metrics = submap_render_metrics(writer.messages, seq, render_config(cfg))
+        row = {
+            "agent": agent_id, "frames": result.frames, "keyframes": result.keyframes, "submaps": result.submaps,
+            "gaussians_sent": result.gaussians_sent, "bytes_sent": result.bytes_sent,
+            "ate_rmse_cm": trajectory_ate_cm(agent.poses, seq), "render": metrics.to_dict(),
+            "seconds": round(result.seconds, 2), "fps": round(result.frames / result.seconds, 3),
+        }
+        (result.folder / "eval.json").write_text(json.dumps(row, indent=1))
+        rows.append(row)
+    (out_dir / "agents.json").write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+def run_ablation(cfg_source: str, overrides: list[str], out: Path, modes: tuple[str, ...] = MODES, report_only: bool = False,
+                 progress: bool = True, cells: list[str] | None = None) -> list[dict]:
+    """Run (or read back) the cells of the grid (`cells`: a subset by name, run in that order), then
+    write ablation.json and ablation.md over every cell of the grid that has results."""
+    from cokoslam.config import load_config
+    from cokoslam.evaluation.ablation import cell_record, format_ablation, grid, select_cells
+
+    out.mkdir(parents=True, exist_ok=True)
+    todo = select_cells(grid(modes), cells)
+    for i, cell in enumerate(todo):
+        if report_only or (out / cell.name / "metrics.json").is_file():
+            continue
+        print(f"[{i + 1}/{len(todo)}] {cell.name}")
+        cfg = load_config(cfg_source, [*overrides, *cell.overrides()])
+        run_and_evaluate(cfg, out / cell.name, progress=progress)
+    records = []
+    for cell in grid(modes):
+        metrics_path = out / cell.name / "metrics.json"
+        if not metrics_path.is_file():
+            log.warning("cell %s: no %s (not run); left out of the table", cell.name, metrics_path)
+            continue
+        records.append(cell_record(cell, json.loads(metrics_path.read_text())))
+    write_atomic(out / "ablation.json", json.dumps(records, indent=1).encode())
+    write_atomic(out / "ablation.md", format_ablation(records).encode())
+    print(format_ablation(records))
+    return records

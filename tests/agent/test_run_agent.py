@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from cokoslam.agent.run import run_agents_locally
+from cokoslam.launch import run_agents_locally
 from cokoslam.config import load_config
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.transport.wire import decode

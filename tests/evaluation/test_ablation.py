@@ -7,7 +7,8 @@ import pytest
 from cokoslam.config import load_config
 from cokoslam.config.presets import PRESETS, preset_overrides
 from cokoslam.errors import ConfigError
-from cokoslam.evaluation.ablation import Cell, format_ablation, grid, run_ablation
+from cokoslam.evaluation.ablation import Cell, format_ablation, grid
+from cokoslam.launch import run_ablation
 
 
 def test_grid_is_the_papers_twelve_cells_and_their_configs_resolve():

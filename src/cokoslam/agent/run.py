@@ -160,35 +160,3 @@ def load_configured_dataset(cfg: CokoConfig):
     return load_dataset(cfg.dataset.kind, cfg.dataset.path, resize=cfg.dataset.resize, stride=cfg.dataset.stride,
                         frame_limit=cfg.dataset.frame_limit, split_agents=cfg.dataset.split_agents,
                         split_overlap=cfg.dataset.split_overlap, **kwargs)
-
-
-def run_agents_locally(cfg: CokoConfig, out_dir: Path, progress: bool = True) -> list[dict]:
-    """Run the configured agents one after another in this process; evaluate each against its
-    ground truth (offline, after the run) and write agent_<id>/eval.json. Returns summary rows."""
-    from cokoslam.agent.agent import render_config
-    from cokoslam.config.loader import dump_config
-    from cokoslam.evaluation.agent_eval import submap_render_metrics, trajectory_ate_cm
-
-    ds = load_configured_dataset(cfg)
-    ids = cfg.agents if cfg.agents is not None else sorted(ds.agents)
-    missing = [i for i in ids if i not in ds.agents]
-    if missing:
-        raise ValueError(f"agents {missing} not in the dataset (it has {sorted(ds.agents)})")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
-    run_id = out_dir.name
-    rows = []
-    for agent_id in ids:
-        seq = ds.agents[agent_id]
-        result, agent, writer = run_agent(cfg, seq, agent_id, out_dir, run_id, progress=progress)
-        metrics = submap_render_metrics(writer.messages, seq, render_config(cfg))
-        row = {
-            "agent": agent_id, "frames": result.frames, "keyframes": result.keyframes, "submaps": result.submaps,
-            "gaussians_sent": result.gaussians_sent, "bytes_sent": result.bytes_sent,
-            "ate_rmse_cm": trajectory_ate_cm(agent.poses, seq), "render": metrics.to_dict(),
-            "seconds": round(result.seconds, 2), "fps": round(result.frames / result.seconds, 3),
-        }
-        (result.folder / "eval.json").write_text(json.dumps(row, indent=1))
-        rows.append(row)
-    (out_dir / "agents.json").write_text(json.dumps(rows, indent=1))
-    return rows

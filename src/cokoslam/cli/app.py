@@ -106,7 +106,7 @@ def _run_agents_only(cfg, out: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from cokoslam.agent.run import run_agents_locally
+    from cokoslam.launch import run_agents_locally
 
     rows = run_agents_locally(cfg, out)
     table = Table(title=f"{cfg.name}: {out}")
@@ -213,7 +213,7 @@ def ablation(
 
     Example: coko ablation synthetic --dataset out/demo_scene --out runs/ablation --set dataset.stride=2
     """
-    from cokoslam.evaluation.ablation import run_ablation
+    from cokoslam.launch import run_ablation
 
     overrides = list(set_ or []) + [f"dataset.path={dataset}"]
     run_ablation(config, overrides, out, modes=tuple(m.strip() for m in modes.split(",") if m.strip()), report_only=report_only,

@@ -4,19 +4,15 @@ Each cell is a whole run (server and agent processes over Zenoh, then the evalua
 OUT/<cell>/, with "keyframing off" meaning MAGiC-SLAM's rule (every 5th frame, a new submap every
 50). A cell whose metrics.json already exists is read back, not recomputed, so an interrupted
 ablation resumes and the tables can be re-made from saved results (`coko ablation ... --report-only`).
-Writes OUT/ablation.json (a list of cells, §10) and OUT/ablation.md.
+`cokoslam.launch.run_ablation` makes the runs and writes OUT/ablation.json (a list of cells, §10) and
+OUT/ablation.md; this module defines the cells and the table.
 """
 
 from __future__ import annotations
 
-import json
-import logging
 from dataclasses import dataclass
-from pathlib import Path
 
-from cokoslam.fileio import write_atomic
 
-log = logging.getLogger(__name__)
 
 MODES = ("pcd", "rd", "cd")
 
@@ -90,35 +86,6 @@ def select_cells(cells: list[Cell], names: list[str] | None) -> list[Cell]:
     if unknown:
         raise ValueError(f"unknown ablation cell(s) {unknown} (cells: {', '.join(by_name)})")
     return [by_name[n] for n in names]
-
-
-def run_ablation(cfg_source: str, overrides: list[str], out: Path, modes: tuple[str, ...] = MODES, report_only: bool = False,
-                 progress: bool = True, cells: list[str] | None = None) -> list[dict]:
-    """Run (or read back) the cells of the grid (`cells`: a subset by name, run in that order), then
-    write ablation.json and ablation.md over every cell of the grid that has results."""
-    from cokoslam.config import load_config
-
-    out.mkdir(parents=True, exist_ok=True)
-    todo = select_cells(grid(modes), cells)
-    for i, cell in enumerate(todo):
-        if report_only or (out / cell.name / "metrics.json").is_file():
-            continue
-        from cokoslam.launch import run_and_evaluate
-
-        print(f"[{i + 1}/{len(todo)}] {cell.name}")
-        cfg = load_config(cfg_source, [*overrides, *cell.overrides()])
-        run_and_evaluate(cfg, out / cell.name, progress=progress)
-    records = []
-    for cell in grid(modes):
-        metrics_path = out / cell.name / "metrics.json"
-        if not metrics_path.is_file():
-            log.warning("cell %s: no %s (not run); left out of the table", cell.name, metrics_path)
-            continue
-        records.append(cell_record(cell, json.loads(metrics_path.read_text())))
-    write_atomic(out / "ablation.json", json.dumps(records, indent=1).encode())
-    write_atomic(out / "ablation.md", format_ablation(records).encode())
-    print(format_ablation(records))
-    return records
 
 
 def _total_mb(rec: dict, key: str = "bytes_per_agent") -> float:
