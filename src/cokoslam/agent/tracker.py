@@ -26,7 +26,6 @@ not change), and the loop stops early once the best loss has improved by less th
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -171,15 +170,12 @@ class Tracker:
         kept only when it lowers the robust cost, else the damping grows. Coarse to fine: up to
         `gn_iterations` steps on every gn_pixel_step-th row and column, then `gn_fine_iterations`
         on every (gn_pixel_step / 2)-th (costs on the two pixel sets are not compared: the fine
-        phase starts with a pass of its own). The passes bin into 8x8 tiles:
-        the kernel walks, per sampled pixel, its tile row's entries, so smaller tiles mean fewer
-        entries that miss it. Returns (T_wc, initial cost,
+        phase starts with a pass of its own). Returns (T_wc, initial cost,
         final cost, passes)."""
         model = _on_cpu(model)  # the native kernel takes CPU tensors: a CPU copy of a CUDA submap
         dtype = model.dtype
         viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype)
         settings = self.render_cfg.settings if self.render_cfg.settings is not None else RasterSettings()
-        gn_settings = dataclasses.replace(settings, tile_size=8)
         with torch.no_grad():
             means0, quats0 = transform_gaussians(viewmat0, model.means.detach(), model.quats.detach())
         scales, opac, colors = model.scales.detach(), model.opacities.detach(), model.colors.detach()
@@ -201,7 +197,7 @@ class Tracker:
         def equations(D: np.ndarray, w: PoseGNWeights):
             Dt = torch.as_tensor(D, dtype=dtype)
             means = means0 @ Dt[:3, :3].T + Dt[:3, 3]
-            return pose_normal_equations(means, quats0, scales, opac, colors, cam, gn_settings, gt_rgb, gt_depth, w)
+            return pose_normal_equations(means, quats0, scales, opac, colors, cam, settings, gt_rgb, gt_depth, w)
 
         D = np.eye(4)
         passes, initial, final = 0, float("nan"), float("nan")

@@ -167,7 +167,7 @@ def pose_normal_equations_reference(
     out, J = out[::step, ::step], J[::step, ::step]
     gt_rgb, gt_depth = gt_rgb.to(dtype)[::step, ::step], gt_depth.to(dtype)[::step, ::step]
     A = out[..., 4]
-    covered = J.new_zeros(A.shape, dtype=torch.bool) | (A > 0)
+    covered = A > 0
     wa = A ** w.alpha_power if w.alpha_power > 0 else torch.ones_like(A)
     valid = gt_depth > 0
     color_ok = covered & (valid if w.color_needs_depth else torch.ones_like(valid))
