@@ -3,8 +3,9 @@ over Zenoh on loopback exactly as they would across machines (`coko run`, `coko 
 
 The launcher writes the resolved config into the run folder, picks a free loopback port, starts
 `coko server` and the `coko agent`s as subprocesses (each with its own log under RUN/logs/),
-shows one progress bar per agent from the status files they write, and fails fast with the log's
-tail when any process fails. The cores are shared out: each process gets
+shows one progress bar per agent from the status files they write (on a terminal; otherwise a line
+per agent and one for the server at most every `cokoslam.progress.LINE_INTERVAL_S` seconds), and
+fails fast with the log's tail when any process fails. The cores are shared out: each process gets
 max(1, cores // agents) OpenMP/torch threads.
 """
 
@@ -24,6 +25,7 @@ from cokoslam.config.schema import CokoConfig
 from cokoslam.errors import CokoError
 from cokoslam.evaluation.ablation import MODES
 from cokoslam.fileio import write_atomic
+from cokoslam.progress import LineReporter, format_duration, is_terminal
 
 
 class LaunchError(CokoError):
@@ -61,6 +63,11 @@ class Proc:
     log: Path
 
 
+def _say(key: str, text: str) -> None:
+    """A one-off progress line (off a terminal, where the bars of long steps print nothing)."""
+    print(f"{key}: {text}", file=sys.stderr, flush=True)
+
+
 def _spawn(name: str, args: list[str], log: Path, threads: int) -> Proc:
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), OMP_WAIT_POLICY="PASSIVE", PYTHONUNBUFFERED="1")
     handle = open(log, "wb")
@@ -70,10 +77,14 @@ def _spawn(name: str, args: list[str], log: Path, threads: int) -> Proc:
 
 
 def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: bool = True, timeout_s: float | None = None) -> dict:
-    """Run server + agents as processes; returns server.json. Raises LaunchError on any failure."""
+    """Run server + agents as processes; returns server.json. Raises LaunchError on any failure.
+    `progress`: bars on stderr when it is a terminal, else lines (`agent_line`, `server_line`)."""
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from cokoslam.agent.run import agent_line
     from cokoslam.config.loader import dump_config
+    from cokoslam.server.node import final_server_line, server_line
 
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
@@ -91,9 +102,13 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
                                     "--out", str(run_dir), "--run-id", run_id, "--quiet"], run_dir / "logs" / f"agent_{i}.log", threads)
               for i in agent_ids]
     procs = [server, *agents]
+    lines = LineReporter() if progress and not is_terminal(sys.stderr) else None
+    logs = {i: p.log for i, p in zip(agent_ids, agents)}
+    finished: set[str] = set()  # sources whose last line was printed: agent ids, "merging"
     try:
         with Progress(TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                      TimeElapsedColumn(), disable=not progress, refresh_per_second=2) as bar:
+                      TimeElapsedColumn(), disable=not progress or lines is not None, refresh_per_second=2,
+                      console=Console(stderr=True)) as bar:
             tasks = {i: bar.add_task(f"agent {i}", total=None, info="starting") for i in agent_ids}
             server_task = bar.add_task("server", total=None, info="starting")
             while server.popen.poll() is None:
@@ -106,10 +121,20 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
                     if st:
                         bar.update(tasks[i], completed=st["frame"], total=st["frames"],
                                    info=f"submap {st['submap']}, {st['keyframes']} KF, {st['gaussians']} G")
+                    if lines is not None and f"agent {i}" not in finished:
+                        last = bool(st) and st["frame"] >= st["frames"]
+                        lines.report(f"agent {i}", agent_line(st) if st else f"starting (log {logs[i]})", final=last)
+                        if last:
+                            finished.add(f"agent {i}")
                 sst = _read_json(run_dir / "server_status.json")
                 if sst:
                     received = sum(sst["submaps"].values())
                     bar.update(server_task, info=f"{sst['stage']}: {received} submaps, loops {sst['loops_accepted']}/{sst['loops_proposed']}")
+                    if lines is not None:
+                        merging = sst["stage"] == "merging" and "merging" not in finished
+                        lines.report("server", server_line(sst), final=merging)
+                        if merging:
+                            finished.add("merging")
                 if timeout_s is not None and time.monotonic() - t0 > timeout_s:
                     raise LaunchError(f"run exceeded {timeout_s:.0f} s; logs in {run_dir / 'logs'}")
                 time.sleep(0.5)
@@ -135,6 +160,8 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
         raise LaunchError(f"the server finished without writing {run_dir / 'server.json'}; log {server.log}")
     summary.setdefault("timing_s", {})["wall"] = round(time.monotonic() - t0, 2)
     (run_dir / "server.json").write_text(json.dumps(summary, indent=1))
+    if lines is not None:
+        lines.report("server", final_server_line(summary, time.monotonic() - t0), final=True)
     return summary
 
 
@@ -151,7 +178,13 @@ def run_and_evaluate(cfg: CokoConfig, run_dir: Path, progress: bool = True, time
         raise ValueError(f"agents {missing} not in {cfg.dataset.path} (it has {sorted(ds.agents)})")
     t0 = time.monotonic()
     launch_run(cfg, run_dir, ids, progress=progress, timeout_s=timeout_s)
-    metrics = evaluate_run(run_dir, progress=progress)
+    lines = progress and not is_terminal(sys.stderr)  # the evaluation's bars only on a terminal
+    if lines:
+        _say("eval", "rendering the merged map and the agents' submaps against the ground truth")
+    t_eval = time.monotonic()
+    metrics = evaluate_run(run_dir, progress=progress and not lines)
+    if lines:
+        _say("eval", f"done in {format_duration(time.monotonic() - t_eval)}")
     print(format_table(metrics))
     print(f"run folder: {run_dir} (report.md, metrics.json, map.ply, plots/) in {time.monotonic() - t0:.0f} s")
     return metrics
@@ -165,7 +198,13 @@ def demo_scene(agents: int, frames: int, progress: bool = True) -> Path:
     root = cache_dir() / "scenes" / f"demo-{agents}a-{frames}f-320x240-s0"
     settings = dict(agents=agents, frames=frames, width=320, height=240, seed=0)
     if not matches_manifest(root, depth_noise=False, **settings):
-        generate_dataset(root, progress=progress, **settings)
+        lines = progress and not is_terminal(sys.stderr)  # the generator's bar only on a terminal
+        if lines:
+            _say("scene", f"making the synthetic scene ({agents} agents x {frames} frames) in {root}, once (cached)")
+        t0 = time.monotonic()
+        generate_dataset(root, progress=progress and not lines, **settings)
+        if lines:
+            _say("scene", f"ready in {format_duration(time.monotonic() - t0)}")
     return root
 
 

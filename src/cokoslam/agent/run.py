@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 from tqdm import tqdm
@@ -23,6 +25,7 @@ from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
 from cokoslam.fileio import write_atomic
 from cokoslam.geometry.se3 import rotmat_to_quat_wxyz
+from cokoslam.progress import LineReporter, format_duration, is_terminal, rate_and_eta
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.transport.wire import encode, split_sizes
 
@@ -78,6 +81,17 @@ def write_status(path: Path, status: dict) -> None:
     write_atomic(path, json.dumps(status).encode(), durable=False)
 
 
+def agent_line(st: dict) -> str:
+    """One progress line from a status dict (the fields `run_agent` writes to status.json); the
+    launcher prints the same line from the agents' status files."""
+    frame, frames = st.get("frame", 0), st.get("frames", 0)
+    fps, eta = st.get("fps"), st.get("eta_s")
+    pct = f" ({100 * frame // frames}%)" if frames else ""
+    return (f"frame {frame}/{frames}{pct}, {st.get('keyframes', 0)} keyframes, {st.get('submaps', 0)} submaps "
+            f"({st.get('submaps_sent', 0)} sent), {st.get('gaussians', 0)} G, "
+            f"{'?' if fps is None else f'{fps:.2f}'} frame/s, {format_duration(st.get('seconds'))}, ETA {format_duration(eta)}")
+
+
 def run_agent(
     cfg: CokoConfig,
     seq: RGBDDataset,
@@ -90,6 +104,7 @@ def run_agent(
     status_path: Path | None = None,
     checkpoint: bool = False,
     resume_from: Checkpoint | None = None,
+    progress_stream: TextIO | None = None,
 ) -> tuple[AgentRunResult, Agent, SubmapWriter]:
     """Run one agent over its whole sequence and write its folder under `out_dir`.
 
@@ -98,6 +113,8 @@ def run_agent(
     `checkpoint=True` writes agent_<id>/checkpoint.json after every finished submap (after its copy
     is stored and it is handed to `send`); `resume_from` continues from such a checkpoint (the
     frames from its first frame on are processed again, see `cokoslam.agent.checkpoint`).
+    `progress` goes to `progress_stream` (default stderr): a bar on a terminal, else a line at most
+    every `cokoslam.progress.LINE_INTERVAL_S` seconds (`agent_line`) and a final one.
     """
     folder = out_dir / f"agent_{agent_id}"
     writer = SubmapWriter(folder / "submaps", cfg.transport.precision)
@@ -120,20 +137,35 @@ def run_agent(
             agent.resume_at(list(resume_from.poses), records, resume_from.next_submap_id, resume_from.anchor_pose)
         log.info("agent %d: resuming at frame %d of %d with submap %d", agent_id, start, len(seq), resume_from.next_submap_id)
     t0 = time.perf_counter()
-    bar = tqdm(range(start, len(seq)), desc=f"agent {agent_id}", unit="frame", disable=not progress, dynamic_ncols=True,
-               initial=start, total=len(seq))
+    stream = progress_stream if progress_stream is not None else sys.stderr
+    lines = LineReporter(stream) if progress and not is_terminal(stream) else None
+    key = f"agent {agent_id}"
+    bar = tqdm(range(start, len(seq)), desc=key, unit="frame", disable=not progress or lines is not None, dynamic_ncols=True,
+               initial=start, total=len(seq), file=stream)
     keyframes = sum(r.decision != "skip" for r in agent.records)
+    st: dict = {}
     for i in bar:
         rec = agent.process(seq[i])
         keyframes += rec.decision != "skip"
         bar.set_postfix(submap=rec.submap_id, kf=keyframes, G=len(agent.submap.model))
+        seconds = time.perf_counter() - t0
+        fps, eta = rate_and_eta(i + 1 - start, len(seq) - start, seconds)
+        st = {"agent": agent_id, "frame": i + 1, "frames": len(seq), "first_frame": start, "keyframes": keyframes,
+              "submap": rec.submap_id, "submaps": agent.n_submaps, "submaps_sent": len(writer.messages),
+              "gaussians": len(agent.submap.model), "seconds": round(seconds, 2),
+              "fps": None if fps is None else round(fps, 3), "eta_s": None if eta is None else round(eta, 1)}
         if status_path is not None:
-            write_status(status_path, {"agent": agent_id, "frame": i + 1, "frames": len(seq), "keyframes": keyframes,
-                                       "submap": rec.submap_id, "gaussians": len(agent.submap.model), "seconds": round(time.perf_counter() - t0, 2)})
+            write_status(status_path, st)
+        if lines is not None:
+            lines.report(key, lambda: agent_line(st))
     agent.finish()
     if checkpoint:  # a kill from here on only re-sends what is unacked
         save_checkpoint(folder, checkpoint_from_agent(agent, len(seq)))
     seconds = time.perf_counter() - t0
+    if lines is not None:
+        done = len(seq) - start
+        lines.report(key, f"done, {done} frames, {keyframes} keyframes, {agent.n_submaps} submaps ({len(writer.messages)} sent), "
+                          f"{done / seconds if seconds > 0 else 0:.2f} frame/s in {format_duration(seconds)}", final=True)
 
     timestamps = [float(seq.timestamps[i]) if seq.timestamps is not None else float(i) for i in range(len(seq))]
     write_tum(folder / "trajectory.tum", timestamps, agent.poses)

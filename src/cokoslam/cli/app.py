@@ -131,6 +131,8 @@ def demo(
 ) -> None:
     """The embedded default: make (or reuse) a synthetic multi-agent scene, run a server and one
     process per agent over Zenoh on loopback, merge, evaluate, print the tables, write the report.
+    Progress: a bar per agent on a terminal; piped or redirected, a line per agent and one for the
+    server every 5 s.
 
     Example: coko demo --agents 3 --out runs/demo3
     """
@@ -151,7 +153,7 @@ def server(
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the submaps already in OUT/store (after a crash).")] = False,
     expect: Annotated[Optional[int], typer.Option(min=1, help="Merge only once this many agents are done (default: every agent seen).")] = None,
     run_id: Annotated[Optional[str], typer.Option(help="Accept only this run id (default: any).")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars (for log files).")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress (else bars on a terminal, a line every 5 s when stderr is not one).")] = False,
     zenoh_config: Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config merged under ours (TLS, auth, access control; docs/deployment.md).")] = None,
 ) -> None:
     """The server alone: store and register submaps as they arrive, merge when every agent is done.
@@ -176,7 +178,7 @@ def agent(
     out: Annotated[Path, typer.Option(help="Folder for this agent's own outputs (agent_<id>/ inside).")] = Path("runs/agent"),
     run_id: Annotated[str, typer.Option(help="Run id shared with the server.")] = "coko",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar (for log files).")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress (else a bar on a terminal, a line every 5 s when stderr is not one).")] = False,
     zenoh_config: Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config merged under ours (TLS, auth; docs/deployment.md).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/agent_<id>/checkpoint.json after a crash (re-sends unacknowledged submaps; redoes the work since the last finished submap).")] = False,
 ) -> None:

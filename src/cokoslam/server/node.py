@@ -16,6 +16,10 @@ With an HMAC secret (`transport.hmac_secret_file` or COKO_HMAC_SECRET) unsigned 
 messages are rejected and counted like any other bad message, acks and pose corrections are
 signed, and the store re-verifies signatures on --resume. `zenoh_config` is a user's Zenoh config
 file (TLS, authentication, access control) merged under ours.
+
+Progress (`progress=True`): on a terminal, the merge and refinement bars; when stderr is not a
+terminal, a `server_line` at most every `cokoslam.progress.LINE_INTERVAL_S` seconds instead, and a
+final one.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -30,6 +35,7 @@ from pathlib import Path
 
 from cokoslam.fileio import write_atomic
 from cokoslam.config.schema import CokoConfig
+from cokoslam.progress import LineReporter, format_duration, is_terminal
 from cokoslam.transport.messages import AckMessage, DoneMessage, HeartbeatMessage, SubmapMessage
 
 log = logging.getLogger(__name__)
@@ -46,6 +52,8 @@ class ServerState:
     duplicates: int = 0
     loops_proposed: int = 0
     loops_accepted: int = 0
+    registered: int = 0  # submaps through the pipeline (loop detection, registration)
+    merged_agents: list[int] = field(default_factory=list)  # from the latest pose-graph solve
     stage: str = "waiting"
 
     def complete(self, expect: int | None) -> bool:
@@ -57,7 +65,35 @@ class ServerState:
     def as_dict(self) -> dict:
         return {"stage": self.stage, "submaps": {str(a): len(s) for a, s in sorted(self.submaps.items())},
                 "done": sorted(self.done), "rejected": self.rejected, "duplicates": self.duplicates,
-                "loops_proposed": self.loops_proposed, "loops_accepted": self.loops_accepted}
+                "loops_proposed": self.loops_proposed, "loops_accepted": self.loops_accepted,
+                "registered": self.registered, "merged_agents": list(self.merged_agents)}
+
+
+def server_line(st: dict) -> str:
+    """One progress line from a status dict (`ServerState.as_dict`, i.e. server_status.json); the
+    launcher prints the same line from the server's status file."""
+    per_agent = st.get("submaps", {})
+    received = sum(per_agent.values())
+    parts = [st.get("stage", "?"),
+             f"submaps received {received}" + (f" ({', '.join(f'agent {a}: {n}' for a, n in per_agent.items())})" if per_agent else ""),
+             f"registered {st.get('registered', 0)}",
+             f"loops {st.get('loops_accepted', 0)} accepted / {st.get('loops_proposed', 0) - st.get('loops_accepted', 0)} rejected"]
+    if st.get("merged_agents"):
+        parts.append(f"merged agents {st['merged_agents']}")
+    if st.get("done"):
+        parts.append(f"agents done {st['done']}")
+    bad = sum(st.get("rejected", {}).values())
+    if bad or st.get("duplicates"):
+        parts.append(f"{bad} bad messages, {st.get('duplicates', 0)} duplicates")
+    return ", ".join(parts)
+
+
+def final_server_line(summary: dict, seconds: float) -> str:
+    """The last progress line, from the server summary (server.json)."""
+    accepted, proposed = summary.get("loops_accepted", 0), summary.get("loops_proposed", 0)
+    return (f"finished, merged agents {summary.get('merged_agents', [])}, unmerged {summary.get('unmerged_agents', [])}, "
+            f"loops {accepted} accepted / {proposed - accepted} rejected, "
+            f"{summary.get('gaussians', {}).get('refined', '?')} Gaussians in the map, {format_duration(seconds)}")
 
 
 def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False, expect: int | None = None,
@@ -77,7 +113,9 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         dump_config(cfg, out_dir / "config.yaml")
     secret = resolve_secret(cfg.transport.hmac_secret_file)
     store = SubmapStore(out_dir / "store", secret=secret)
-    pipeline = ServerPipeline.from_config(cfg, out_dir, progress=progress)
+    lines = LineReporter() if progress and not is_terminal(sys.stderr) else None
+    pipeline = ServerPipeline.from_config(cfg, out_dir, progress=progress and lines is None)
+    t0 = time.monotonic()
     state = ServerState()
     status_path = out_dir / "server_status.json"
 
@@ -93,9 +131,13 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
                 state.stage = f"registering agent {msg.agent_id} submap {msg.submap_id}"
                 node = f"{msg.agent_id}/{msg.submap_id}"
                 registered[node] = registered.get(node, 0) + 1
-                for rec in pipeline.add_submap(msg):
+                records = pipeline.add_submap(msg)
+                for rec in records:
                     state.loops_proposed += 1
                     state.loops_accepted += bool(rec.accepted)
+                state.registered += 1
+                if any(rec.accepted for rec in records):  # add_submap solved then: solve() returns that result
+                    state.merged_agents = list(pipeline.solve().merged_agents)
             except BaseException as exc:  # noqa: BLE001 - reported by the main thread
                 failure.append(exc)
                 return
@@ -128,6 +170,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
             if failure:
                 raise failure[0]
             write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
+            if lines is not None:
+                lines.report("server", lambda: server_line(state.as_dict()))
             item = link.next_message(timeout_s=0.5)
             if item is None:
                 if idle_timeout_s is not None and time.monotonic() - last_activity > idle_timeout_s:
@@ -163,6 +207,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
             raise failure[0]
         state.stage = "merging"
         write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
+        if lines is not None:
+            lines.report("server", server_line(state.as_dict()), final=True)
         summary = pipeline.finish()
         for agent_id in sorted(state.done):
             link.send_poses(pipeline.pose_corrections(agent_id))
@@ -174,5 +220,7 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         write_atomic(out_dir / "server.json", json.dumps(summary, indent=1).encode())
         state.stage = "finished"
         write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
+        if lines is not None:
+            lines.report("server", final_server_line(summary, time.monotonic() - t0), final=True)
         time.sleep(1.0)  # let Zenoh flush the pose corrections before the session closes
     return summary
