@@ -28,10 +28,13 @@ METRICS = {
     "merge": {"merged_agents": [0, 1], "unmerged_agents": [2], "reference_agent": 0, "loops_proposed": 9, "loops_accepted": 4,
               "loops_rejected_by_reason": {"low_fitness": 5},
               "relative_pose_error": {"1": {"trans_cm": 1.234, "rot_deg": 0.321}},
-              "keyframe_ate": {"rmse_cm": 0.9, "rmse_cm_unaligned": 1.1, "keyframes": 79, "per_agent_cm": {"0": 0.8, "1": 1.0}}},
+              "keyframe_ate": {"rmse_cm": 0.9, "rmse_cm_unaligned": 1.1, "keyframes": 79, "per_agent_cm": {"0": 0.8, "1": 1.0},
+                               "per_agent_unaligned_cm": {"0": 0.85, "1": 1.3}}},
     "render": {"train": {"psnr": 33.12, "ssim": 0.95, "ms_ssim": 0.971, "lpips": None, "depth_l1_cm": 1.5, "views": 60,
                          "keyframes": 79, "view_stride": 2},
-               "novel": None,
+               "held_out": {"psnr": 30.5, "ssim": 0.9, "ms_ssim": 0.96, "lpips": 0.12, "depth_l1_cm": 2.5, "views": 40,
+                            "test_views": 40, "view_stride": 1},
+               "non_keyframes": None,
                "agents_submaps": {"psnr": 34.0, "ssim": 0.96, "ms_ssim": 0.98, "lpips": None, "depth_l1_cm": 1.2, "views": 60,
                                   "keyframes": 109, "view_stride": 2},
                "ms_ssim_scales": 4},
@@ -78,11 +81,14 @@ def test_report_has_the_tables_and_links(tmp_path):
     path = write_report(METRICS, tmp_path)
     text = path.read_text()
     assert path == tmp_path / "report.md"
-    assert "| agent | frames | keyframes | submaps | Gaussians sent | MB sent | ATE [cm] | merged |" in text
-    assert "| 0 (ref) | 300 | 41 | 3 | 123,456 | 7.50 | 0.51 | yes |" in text
-    assert "| 2 | 280 | 30 | 2 | 90,000 | 5.00 | - | no |" in text
-    assert "| all | 880 | 109 | 8 |" in text
-    assert "| merged map (train) | 33.12 | 0.950 | 0.971 | - | 1.50 | 60 of 79 (1 in 2) |" in text
+    assert ("| agent | frames | keyframes | submaps | Gaussians sent | MB sent | ATE merged [cm] | ATE merged, unaligned [cm] "
+            "| ATE own frame [cm] | merged |") in text
+    assert "| 0 (ref) | 300 | 41 | 3 | 123,456 | 7.50 | 0.80 | 0.85 | 0.51 | yes |" in text
+    assert "| 2 | 280 | 30 | 2 | 90,000 | 5.00 | - | - | - | no |" in text
+    assert "| all | 880 | 109 | 8 | 313,456 | 18.50 | 0.90 | 1.10 |  |  |" in text
+    assert "| merged map (train: keyframes) | 33.12 | 0.950 | 0.971 | - | 1.50 | 60 of 79 (1 in 2) |" in text
+    assert "| merged map (novel: held-out views, GT poses) | 30.50 | 0.900 | 0.960 | 0.120 | 2.50 | 40 |" in text
+    assert text.index("held-out views") < text.index("train: keyframes")  # the held-out row leads
     assert "loops proposed / accepted: 9 / 4 (rejected: low_fitness 5)" in text
     assert "| 1 | 1.23 | 0.32 | 1.00 |" in text
     assert "unmerged: [2]" in text and "![trajectories_topview](plots/trajectories_topview.png)" in text

@@ -162,7 +162,7 @@ def gt_run(scene, tmp_path_factory) -> tuple[Path, dict]:
 # ----------------------------------------------------------------------------------------------
 # tests
 # ----------------------------------------------------------------------------------------------
-def test_metrics_json_has_every_design_key_with_the_right_types(gt_run):
+def test_metrics_json_has_every_design_key_with_the_right_types(scene, gt_run):
     run, m = gt_run
     assert json.loads((run / "metrics.json").read_text()) == m
     assert m["schema"] == 1 and isinstance(m["dataset"], str) and m["mode"] in ("rd", "cd", "pcd")
@@ -181,9 +181,15 @@ def test_metrics_json_has_every_design_key_with_the_right_types(gt_run):
     for key in ("psnr", "ssim", "ms_ssim", "depth_l1_cm"):
         assert isinstance(train[key], float), key
     assert isinstance(train["lpips"], float) and 0.0 < train["lpips"] < 1.0
-    novel = m["render"]["novel"]  # the 15 non-keyframe frames of each agent, held out of the map
-    assert novel["held_out_frames"] == 30 and novel["views"] == 30 and set(novel["per_agent"]) == {"0", "1"}
-    assert all(isinstance(novel[key], float) for key in ("psnr", "ssim", "ms_ssim", "lpips", "depth_l1_cm"))
+    non_kf = m["render"]["non_keyframes"]  # the 15 non-keyframe frames of each agent, at their tracked poses
+    assert non_kf["frames"] == 30 and non_kf["views"] == 30 and set(non_kf["per_agent"]) == {"0", "1"}
+    assert all(isinstance(non_kf[key], float) for key in ("psnr", "ssim", "ms_ssim", "lpips", "depth_l1_cm"))
+    held_out = m["render"]["held_out"]  # the synthetic scene's test views of both agents, at GT poses
+    n_test = {str(a): len(tv.frames) for a, tv in scene[1].test_views.items()}
+    assert min(n_test.values()) >= 3  # of the 20 asked for: a 20-frame path sees little of the room
+    assert held_out["test_views"] == held_out["views"] == sum(n_test.values())
+    assert {a: e["views"] for a, e in held_out["per_agent"].items()} == n_test
+    assert all(isinstance(held_out[key], float) for key in ("psnr", "ssim", "ms_ssim", "lpips", "depth_l1_cm"))
     assert train["views"] == 10 and train["view_stride"] == 1
     assert isinstance(m["timing_s"]["total"], float) and m["timing_s"]["total"] == 15.0
 
@@ -312,13 +318,72 @@ def test_total_time_is_the_wall_time_when_the_launcher_measured_it():
     assert _timing({}, {}, 0.0)["total"] == 0.0
 
 
-def test_novel_views_are_the_held_out_frames_at_their_poses_in_the_merged_frame(scene, gt_run):
-    from cokoslam.evaluation.run_eval import _merged_keyframes, _novel_views
+def test_held_out_views_are_the_test_views_at_their_ground_truth_poses_in_the_merged_frame(scene, gt_run):
+    from cokoslam.evaluation.run_eval import _held_out_views, _merged_keyframes
+
+    run, m = gt_run
+    _, ds = scene
+    notes: list[str] = []
+    views = _held_out_views(_merged_keyframes(run, [0, 1], ds, notes), ds, 0, notes)
+    assert not notes and [v.agent for v in views] == [0] * len(ds.test_views[0].frames) + [1] * len(ds.test_views[1].frames)
+    W0 = ds.gt_world_from_agent[0]
+    for v in views:  # the GT run's keyframes are exact: the alignment is the identity
+        np.testing.assert_allclose(v.T_wc, np.linalg.inv(W0) @ ds.test_views[v.agent].world_poses[v.frame], atol=1e-5)
+        # off the agent's path: no test view within 15 cm of a frame the agent was at
+        path = W0 @ ds.relative_gt(0, v.agent) @ ds.agents[v.agent].gt_poses
+        assert np.linalg.norm(path[:, :3, 3] - ds.test_views[v.agent].world_poses[v.frame][:3, 3], axis=1).min() > 0.15
+    # the map is back-projected keyframes of both agents, seen from elsewhere: worse than at the keyframes
+    assert 14.0 < m["render"]["held_out"]["psnr"] < m["render"]["train"]["psnr"]
+
+
+def test_held_out_views_follow_the_reference_agents_alignment(scene, tmp_path):
+    """A merged frame off the GT reference frame by a rigid motion: the test poses follow it."""
+    from cokoslam.evaluation.run_eval import _held_out_views
+
+    _, ds = scene
+    moved = make_pose(Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix(), [0.5, -0.2, 0.1])
+    keyframes = {a: (np.array(KEYFRAMES), np.stack([moved @ ds.relative_gt(0, a) @ ds.agents[a].gt_poses[f] for f in KEYFRAMES]))
+                 for a in (0, 1)}
+    notes: list[str] = []
+    views = _held_out_views(keyframes, ds, 0, notes)
+    W0 = ds.gt_world_from_agent[0]
+    for v in views:
+        np.testing.assert_allclose(v.T_wc, moved @ np.linalg.inv(W0) @ ds.test_views[v.agent].world_poses[v.frame], atol=1e-6)
+    # a run that processed only the first 10 frames keeps the views drawn next to them
+    short = MultiAgentDataset(ds.name, {a: _FirstFrames(ds.agents[a], 10) for a in ds.agents}, ds.gt_world_from_agent,
+                              test_views=ds.test_views)
+    kept = _held_out_views(keyframes, short, 0, notes)
+    assert 0 < len(kept) < len(views)
+    assert all(ds.test_views[v.agent].source_frames[v.frame] <= 9 for v in kept)
+
+
+class _FirstFrames:
+    """The first n frames of a sequence (what a frame_limit run processes)."""
+
+    def __init__(self, seq, n: int):
+        self._seq, self.source_indices, self.gt_poses = seq, np.arange(n), seq.gt_poses  # poses of all: the keyframes index them
+
+    def __len__(self) -> int:
+        return len(self.source_indices)
+
+
+def test_a_dataset_without_test_views_reports_none(scene):
+    from cokoslam.evaluation.run_eval import _held_out_views
+
+    _, ds = scene
+    bare = MultiAgentDataset(ds.name, ds.agents, ds.gt_world_from_agent)
+    notes: list[str] = []
+    assert _held_out_views({0: (np.array(KEYFRAMES), ds.agents[0].gt_poses[KEYFRAMES])}, bare, 0, notes) == []
+    assert notes == ["the dataset has no held-out test views: render.held_out not evaluated"]
+
+
+def test_non_keyframe_views_are_the_other_frames_at_their_tracked_poses_in_the_merged_frame(scene, gt_run):
+    from cokoslam.evaluation.run_eval import _merged_keyframes, _non_keyframe_views
 
     run, _ = gt_run
     _, ds = scene
     notes: list[str] = []
-    views = _novel_views(run, _merged_keyframes(run, [0, 1], ds, notes), ds, notes)
+    views = _non_keyframe_views(run, _merged_keyframes(run, [0, 1], ds, notes), ds, notes)
     assert not notes and len(views) == 30
     for v in views:
         assert v.frame not in KEYFRAMES

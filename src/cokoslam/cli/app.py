@@ -278,6 +278,7 @@ def synth(
     seed: Annotated[int, typer.Option(help="Scene and path seed (deterministic).")] = 0,
     noise: Annotated[bool, typer.Option("--noise", help="Add Kinect-like depth noise and dropout.")] = False,
     reuse: Annotated[bool, typer.Option("--reuse", help="Keep an existing dataset made with the same settings.")] = False,
+    test_views: Annotated[int, typer.Option(min=0, help="Held-out test views per agent, off its path (agent_<i>/test).")] = 20,
 ) -> None:
     """Write a synthetic multi-agent RGB-D dataset with exact ground truth.
 
@@ -286,10 +287,12 @@ def synth(
     from cokoslam.synth import generate_dataset, matches_manifest
 
     width, height = _parse_size(size)
-    if reuse and matches_manifest(out, agents=agents, frames=frames, width=width, height=height, seed=seed, depth_noise=noise):
+    if reuse and matches_manifest(out, agents=agents, frames=frames, width=width, height=height, seed=seed, depth_noise=noise,
+                                  test_views=test_views):
         typer.echo(f"reusing {out} (same settings)")
         return
-    summary = generate_dataset(out, agents=agents, frames=frames, width=width, height=height, seed=seed, depth_noise=noise)
+    summary = generate_dataset(out, agents=agents, frames=frames, width=width, height=height, seed=seed, depth_noise=noise,
+                               test_views=test_views)
     typer.echo(f"wrote {summary.agents} agents x {summary.frames} frames at {width}x{height} to {out} in {summary.seconds:.1f} s")
     typer.echo(f"  contact sheet: {summary.contact_sheet}\n  trajectories:  {summary.topview}")
 

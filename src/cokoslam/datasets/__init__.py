@@ -7,13 +7,14 @@
 `MultiAgentDataset.gt_world_from_agent` and every `gt_poses` are ground truth for evaluation only.
 """
 
-from .base import FileRGBDSequence, LoadOptions, MultiAgentDataset, RGBDDataset
+from .base import FileRGBDSequence, HeldOutViews, LoadOptions, MultiAgentDataset, RGBDDataset
 from .registry import DATASETS, detect_kind, known_kinds, load_dataset
 from .summary import describe
 
 __all__ = [
     "DATASETS",
     "FileRGBDSequence",
+    "HeldOutViews",
     "LoadOptions",
     "MultiAgentDataset",
     "RGBDDataset",

@@ -247,6 +247,27 @@ def _read_only(array: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class HeldOutViews:
+    """One agent's test views (AriaMultiagent's novel views; `coko synth` writes them): frames never
+    given to the agent, at ground-truth poses off its path. EVALUATION ONLY.
+
+    frames: the test images (the dataset's resize applied; no stride or frame limit).
+    world_poses: [T, 4, 4] camera-to-world in the dataset's ground-truth world frame.
+    source_frames: [T] index (before stride) of the path frame each view was drawn next to, so an
+        evaluation of a run that used only part of the path can keep the views of that part.
+    """
+
+    frames: RGBDDataset
+    world_poses: np.ndarray
+    source_frames: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.world_poses.shape != (len(self.frames), 4, 4) or self.source_frames.shape != (len(self.frames),):
+            raise ValueError(f"held-out views: {len(self.frames)} frames, poses {self.world_poses.shape}, "
+                             f"source frames {self.source_frames.shape}")
+
+
+@dataclass(frozen=True)
 class MultiAgentDataset:
     """Agents 0..n-1 (sorted folder order) of one scene, each an `RGBDDataset` in its own frame.
 
@@ -261,12 +282,15 @@ class MultiAgentDataset:
     kind: str = ""
     path: Path | None = None
     notes: tuple[str, ...] = ()  # loader remarks that `describe` prints (e.g. dropped frames)
+    test_views: dict[int, HeldOutViews] | None = None  # per agent, where the dataset has them (evaluation only)
 
     def __post_init__(self) -> None:
         if sorted(self.agents) != list(range(len(self.agents))):
             raise ValueError(f"agent ids must be 0..n-1, got {sorted(self.agents)}")
         if self.gt_world_from_agent is not None and sorted(self.gt_world_from_agent) != sorted(self.agents):
             raise ValueError("gt_world_from_agent must have one transform per agent")
+        if self.test_views is not None and not set(self.test_views) <= set(self.agents):
+            raise ValueError(f"test views of unknown agents {sorted(set(self.test_views) - set(self.agents))}")
 
     def relative_gt(self, agent_a: int, agent_b: int) -> np.ndarray:
         """[4, 4] T_a<-b: maps points in agent b's first-frame frame to agent a's (evaluation only)."""

@@ -29,7 +29,7 @@ from cokoslam.errors import DatasetError
 
 from ._io import list_images, make_intrinsics, numeric_key, require_dir, require_file
 from ._poses import read_matrix_lines
-from .base import FileRGBDSequence, LoadOptions, MultiAgentDataset
+from .base import FileRGBDSequence, HeldOutViews, LoadOptions, MultiAgentDataset
 
 logger = logging.getLogger(__name__)
 
@@ -188,9 +188,32 @@ class ReplicaMultiagent:
             agents[agent_id] = sequence
             assert sequence.world_from_first is not None
             world[agent_id] = sequence.world_from_first
+        tests = _test_views(scene, manifest, depth_scale, intrinsics, options) if manifest is not None else {}
         return MultiAgentDataset(
-            name=scene.name, agents=agents, gt_world_from_agent=world, kind=cls.kind, path=scene
+            name=scene.name, agents=agents, gt_world_from_agent=world, kind=cls.kind, path=scene, test_views=tests or None
         )
+
+
+def _test_views(scene: Path, manifest: dict, depth_scale: float, intrinsics, options: LoadOptions) -> dict[int, HeldOutViews]:
+    """The held-out test views the manifest lists (agent entries with "test_folder"), at the run's resize."""
+    out = {}
+    manifest_path = scene / MANIFEST
+    for entry in manifest["agents"]:
+        if "test_folder" not in entry:
+            continue
+        agent = entry["id"]
+        folder = require_dir(scene / str(entry["test_folder"]), f"agent {agent} test views folder")
+        rgb_paths, depth_paths = _paired_frames(require_dir(folder / "results", "test views results folder"))
+        traj_path = require_file(folder / "traj.txt", "test views trajectory")
+        poses = read_matrix_lines(traj_path)
+        sources = np.asarray(entry.get("test_source_frames", []), dtype=np.int64)
+        if len(poses) != len(rgb_paths) or len(sources) != len(rgb_paths):
+            raise DatasetError(f"{traj_path}: {len(poses)} poses and {len(sources)} test_source_frames in {manifest_path} "
+                               f"for {len(rgb_paths)} test views")
+        frames = FileRGBDSequence(f"{scene.name}/{folder.relative_to(scene)}", rgb_paths, depth_paths, depth_scale, intrinsics,
+                                  world_poses=poses, options=LoadOptions(resize=options.resize), warn_depth_scale=False)
+        out[agent] = HeldOutViews(frames, poses, sources)
+    return out
 
 
 class AriaMultiagent(ReplicaMultiagent):

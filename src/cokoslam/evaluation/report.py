@@ -34,9 +34,17 @@ def _num(value: Any, digits: int = 2) -> str:
 
 
 def agent_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
-    """Per-agent table (the paper's keyframes / MB per agent), with an 'all' row of sums."""
-    headers = ["agent", "frames", "keyframes", "submaps", "Gaussians sent", "MB sent", "ATE [cm]", "merged"]
+    """Per-agent table (the paper's keyframes / MB per agent), with an 'all' row of sums.
+
+    The ATE columns: the merged frame first (the server's corrected keyframe poses of all merged
+    agents against ground truth in the reference agent's frame, with one rigid alignment shared by
+    all agents, and with none), then each agent's own trajectory (every frame, its own frame, its
+    own alignment)."""
+    headers = ["agent", "frames", "keyframes", "submaps", "Gaussians sent", "MB sent", "ATE merged [cm]",
+               "ATE merged, unaligned [cm]", "ATE own frame [cm]", "merged"]
     reference = metrics.get("merge", {}).get("reference_agent")
+    kf = metrics.get("merge", {}).get("keyframe_ate") or {}
+    merged_ate, merged_raw = kf.get("per_agent_cm") or {}, kf.get("per_agent_unaligned_cm") or {}
     rows = []
     agents = metrics.get("agents", {})
     for key in sorted(agents, key=int):
@@ -44,21 +52,26 @@ def agent_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
         name = f"{key} (ref)" if reference is not None and int(key) == int(reference) else key
         rows.append([
             name, _num(a.get("frames")), _num(a.get("keyframes")), _num(a.get("submaps")), _num(a.get("gaussians_sent")),
-            _num(a.get("bytes_sent", 0) / 1e6), _num(a.get("ate_rmse_cm")), _num(bool(a.get("merged", False))),
+            _num(a.get("bytes_sent", 0) / 1e6), _num(merged_ate.get(key)), _num(merged_raw.get(key)), _num(a.get("ate_rmse_cm")),
+            _num(bool(a.get("merged", False))),
         ])
     if len(agents) > 1:
         total = lambda k: sum(int(a.get(k) or 0) for a in agents.values())  # noqa: E731
         rows.append(["all", _num(total("frames")), _num(total("keyframes")), _num(total("submaps")),
-                     _num(total("gaussians_sent")), _num(total("bytes_sent") / 1e6), "", ""])
+                     _num(total("gaussians_sent")), _num(total("bytes_sent") / 1e6), _num(kf.get("rmse_cm")),
+                     _num(kf.get("rmse_cm_unaligned")), "", ""])
     return headers, rows
 
 
 def render_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
-    """Rendering quality: the merged map at the merged keyframes vs the agents' own submaps."""
+    """Rendering quality: the merged map at held-out test views (ground-truth poses), at the merged
+    keyframes and at the non-keyframe frames (tracked poses), vs the agents' own submaps."""
     headers = ["map", "PSNR [dB]", "SSIM", "MS-SSIM", "LPIPS", "depth L1 [cm]", "views"]
     render = metrics.get("render", {})
     rows = []
-    for label, key in (("merged map (train)", "train"), ("merged map (novel)", "novel"), ("agents' submaps (train)", "agents_submaps")):
+    for label, key in (("merged map (novel: held-out views, GT poses)", "held_out"), ("merged map (train: keyframes)", "train"),
+                       ("merged map (non-keyframe frames, tracked poses)", "non_keyframes"),
+                       ("agents' submaps (train)", "agents_submaps")):
         r = render.get(key)
         if r is None:
             continue
@@ -66,7 +79,7 @@ def render_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
             label = f"agents' submaps (train, agents {', '.join(str(a) for a in r['agents'])})"
         views = r.get("views")
         if r.get("view_stride", 1) > 1:
-            views = f"{views} of {r.get('keyframes', r.get('held_out_frames'))} (1 in {r['view_stride']})"
+            views = f"{views} of {r.get('keyframes', r.get('frames', r.get('test_views')))} (1 in {r['view_stride']})"
         rows.append([label, _num(r.get("psnr")), _num(r.get("ssim"), 3), _num(r.get("ms_ssim"), 3), _num(r.get("lpips"), 3),
                      _num(r.get("depth_l1_cm")), _num(views)])
     return headers, rows

@@ -17,9 +17,15 @@ RUN/plots/*.png and RUN/report.md. Metric definitions:
   expected depth). At most `max_views` views: every k-th keyframe (k in the json). LPIPS-AlexNet
   (`evaluation.lpips`) when its weights are installed, else null with the reason in
   render.lpips_note; it is never faked.
-- render.novel: the same metrics at held-out frames: every frame of a merged agent that is not a
-  keyframe (never mapped), at its tracked pose moved into the merged frame by its submap's
-  correction (`_novel_views`); every k-th of them, at most `max_views`.
+- render.held_out: the same metrics at the dataset's held-out test views (`HeldOutViews`: frames no
+  agent saw, at ground-truth poses off the agents' paths, as AriaMultiagent's novel views) of every
+  merged agent, the views drawn next to frames the run processed; their ground-truth poses are
+  carried into the merged frame by the rigid alignment of the reference agent's merged keyframes
+  to its ground truth (`_held_out_views`). Datasets without test views: null, with a note.
+- render.non_keyframes: the same metrics at every frame of a merged agent that is not a keyframe
+  (never mapped, but tracked against the same submaps), at its *tracked* pose moved into the merged
+  frame by its submap's correction (`_non_keyframe_views`): not held out and not at an independent
+  pose, so a weaker test than render.held_out; every k-th of them, at most `max_views`.
 - render.agents_submaps: the baseline the merged map is compared to: each agent's own submaps
   (store/agent_<id>/*.coko) rendered at their own keyframes with the agent's own poses.
 """
@@ -246,16 +252,18 @@ def _summarise(scores: list[dict[str, float]]) -> dict[str, float | None]:
 
 def render_merged_map(
     raw: dict[str, np.ndarray], views: list[View], ds: MultiAgentDataset, cfg: RenderConfig,
-    max_views: int = DEFAULT_MAX_VIEWS, progress: bool = True,
+    max_views: int = DEFAULT_MAX_VIEWS, progress: bool = True, sequences: dict[int, RGBDDataset] | None = None,
 ) -> tuple[dict, list[RenderSample]]:
-    """render.train: the merged map at every k-th merged keyframe; also a few samples for the plot."""
+    """render.train: the merged map at every k-th merged keyframe; also a few samples for the plot.
+    `sequences` (default: the dataset's agents) holds the frames the views index, per agent."""
+    sequences = ds.agents if sequences is None else sequences
     k = view_stride(len(views), max_views)
     chosen = views[::k]
     model = _model_tensors(raw)
     keep = {int(round(x)) for x in np.linspace(0, len(chosen) - 1, RENDER_SAMPLES)} if chosen else set()  # evenly spread
     scores, samples, per_agent = [], [], {}
     for i, view in enumerate(tqdm(chosen, desc="render merged map", unit="view", disable=not progress, dynamic_ncols=True)):
-        s, sample = _render_view(model, ds.agents[view.agent], view, cfg)
+        s, sample = _render_view(model, sequences[view.agent], view, cfg)
         scores.append(s)
         per_agent.setdefault(view.agent, []).append(s)
         if i in keep:
@@ -314,7 +322,7 @@ def _load_run_dataset(cfg: CokoConfig, dataset_path: Path | None, run_dir: Path)
     path = dataset_path if dataset_path is not None else cfg.dataset.path
     if path is None:
         raise RunFolderError(f"{run_dir / 'config.yaml'}: dataset.path is not set; pass the dataset path (--dataset)")
-    kwargs = {} if cfg.dataset.depth_scale is None else {"depth_scale": cfg.dataset.depth_scale}
+    kwargs = cfg.dataset.loader_kwargs()
     return load_dataset(cfg.dataset.kind, Path(path), resize=cfg.dataset.resize, stride=cfg.dataset.stride,
                         frame_limit=cfg.dataset.frame_limit, split_agents=cfg.dataset.split_agents,
                         split_overlap=cfg.dataset.split_overlap, **kwargs)
@@ -377,16 +385,52 @@ def _merged_keyframes(run_dir: Path, merged: list[int], ds: MultiAgentDataset, n
     return out
 
 
-def _novel_views(run_dir: Path, keyframes_merged: dict[int, tuple[np.ndarray, np.ndarray]], ds: MultiAgentDataset,
-                 notes: list[str]) -> list[View]:
-    """Held-out views: every frame of a merged agent that is not a keyframe (never mapped), at its
-    tracked pose (agent_<id>/trajectory.tum) moved into the merged frame by the correction of the
-    submap it was tracked in (that of the keyframe before it: C = T_merged_kf inv(T_agent_kf))."""
+def _held_out_views(keyframes_merged: dict[int, tuple[np.ndarray, np.ndarray]], ds: MultiAgentDataset, reference: int,
+                    notes: list[str]) -> list[View]:
+    """The dataset's test views of every merged agent (View.frame indexes its HeldOutViews.frames),
+    at ground-truth poses in the merged frame: T_merged = inv(A) inv(W_ref) T_world, where W_ref is the
+    reference agent's first frame in the GT world and A the rigid alignment (positions, no scale) of
+    the reference agent's merged keyframes onto its ground truth. Only views drawn next to frames the
+    run processed (source frame <= the agent's last processed frame) are kept."""
+    if not ds.test_views:
+        notes.append("the dataset has no held-out test views: render.held_out not evaluated")
+        return []
+    ref_seq = ds.agents.get(reference)
+    if ds.gt_world_from_agent is None or ref_seq is None or ref_seq.gt_poses is None or reference not in keyframes_merged:
+        notes.append("no ground truth or merged keyframes of the reference agent: render.held_out not evaluated")
+        return []
+    frames, poses = keyframes_merged[reference]
+    if len(frames) >= 3:
+        A = ate(poses, np.asarray(ref_seq.gt_poses)[frames]).alignment
+    else:
+        A = np.eye(4)
+        notes.append(f"render.held_out: reference agent has {len(frames)} merged keyframes, test poses carried without alignment")
+    to_merged = invert(A) @ invert(ds.gt_world_from_agent[reference])
+    views = []
+    for agent in sorted(keyframes_merged):
+        tv = ds.test_views.get(agent)
+        if tv is None:
+            continue
+        seq = ds.agents[agent]
+        last = int(seq.source_indices[-1]) if hasattr(seq, "source_indices") else len(seq) - 1
+        kept = [i for i in range(len(tv.frames)) if int(tv.source_frames[i]) <= last]
+        if len(kept) < len(tv.frames):
+            notes.append(f"agent {agent}: {len(kept)} of {len(tv.frames)} test views are next to frames the run processed")
+        views += [View(agent, i, to_merged @ tv.world_poses[i]) for i in kept]
+    return views
+
+
+def _non_keyframe_views(run_dir: Path, keyframes_merged: dict[int, tuple[np.ndarray, np.ndarray]], ds: MultiAgentDataset,
+                        notes: list[str]) -> list[View]:
+    """Every frame of a merged agent that is not a keyframe (never mapped, but tracked against the
+    same submaps), at its tracked pose (agent_<id>/trajectory.tum) moved into the merged frame by the
+    correction of the submap it was tracked in (that of the keyframe before it: C = T_merged_kf
+    inv(T_agent_kf)). Not held-out views: `_held_out_views` are."""
     views = []
     for agent, (kf_frames, kf_poses) in keyframes_merged.items():
         path = run_dir / f"agent_{agent}" / "trajectory.tum"
         if not path.is_file() or agent not in ds.agents or len(kf_frames) == 0:
-            notes.append(f"agent {agent}: no {path.relative_to(run_dir)}: no novel views")
+            notes.append(f"agent {agent}: no {path.relative_to(run_dir)}: no non-keyframe views")
             continue
         ts, poses = read_tum(path)
         tracked = {int(i): T for i, T in zip(frame_indices(ts, ds.agents[agent]), poses) if i >= 0}
@@ -426,12 +470,15 @@ def _keyframe_ate(
     aligned = ate(E, G)
     T = aligned.alignment
     err = np.linalg.norm(transform_points(E[:, :3, 3], T) - G[:, :3, 3], axis=1)
-    per_agent = {str(a): float(100.0 * np.sqrt(np.mean(err[owner_arr == a] ** 2))) for a in keyframes if (owner_arr == a).any()}
+    err_raw = np.linalg.norm(E[:, :3, 3] - G[:, :3, 3], axis=1)
+    rms = lambda e, a: float(100.0 * np.sqrt(np.mean(e[owner_arr == a] ** 2)))  # noqa: E731
+    present = [a for a in keyframes if (owner_arr == a).any()]
     result = {
         "rmse_cm": aligned.rmse_cm,
         "rmse_cm_unaligned": ate(E, G, align=False).rmse_cm,
         "keyframes": aligned.n,
-        "per_agent_cm": per_agent,
+        "per_agent_cm": {str(a): rms(err, a) for a in present},
+        "per_agent_unaligned_cm": {str(a): rms(err_raw, a) for a in present},
     }
     return result, gt_poses
 
@@ -604,17 +651,24 @@ def evaluate_run(
         train, samples = render_merged_map(map_raw, views, ds, render_cfg, max_views, progress)
         if train["view_stride"] > 1:
             notes.append(f"render.train: {train['views']} of {len(views)} merged keyframes (1 in {train['view_stride']})")
-    novel = None
-    novel_views = _novel_views(run_dir, keyframes_merged, ds, notes) if map_raw is not None else []
-    if novel_views:
-        novel, _ = render_merged_map(map_raw, novel_views, ds, render_cfg, max_views, progress)
-        novel["held_out_frames"] = novel.pop("keyframes")
+    held_out = None
+    held_out_views = _held_out_views(keyframes_merged, ds, reference, notes) if map_raw is not None else []
+    if held_out_views:
+        held_out, _ = render_merged_map(map_raw, held_out_views, ds, render_cfg, max_views, progress,
+                                        sequences={a: tv.frames for a, tv in (ds.test_views or {}).items()})
+        held_out["test_views"] = held_out.pop("keyframes")
+    non_keyframes = None
+    non_keyframe_views = _non_keyframe_views(run_dir, keyframes_merged, ds, notes) if map_raw is not None else []
+    if non_keyframe_views:
+        non_keyframes, _ = render_merged_map(map_raw, non_keyframe_views, ds, render_cfg, max_views, progress)
+        non_keyframes["frames"] = non_keyframes.pop("keyframes")
     baseline = render_agent_submaps({a: m for a, m in messages.items() if m and a in ds.agents}, ds, render_cfg, max_views, progress,
                                     headline_agents=merged)
     first = next(iter(ds.agents.values()))
     render = {
         "train": train,
-        "novel": novel,
+        "held_out": held_out,
+        "non_keyframes": non_keyframes,
         "agents_submaps": baseline,
         "ms_ssim_scales": ms_ssim_scales(first.intrinsics.height, first.intrinsics.width),
         "lpips_note": (f"LPIPS-AlexNet v0.1, weights from {lpips_status()[1]}" if lpips_status()[0]

@@ -4,6 +4,8 @@ OUT/manifest.json
 OUT/agent_<i>/results/frame%06d.jpg   RGB, JPEG quality 95 (BGR on disk, as cv2 writes it)
 OUT/agent_<i>/results/depth%06d.png   uint16, round(depth_m * 6553.5), 0 = invalid
 OUT/agent_<i>/traj.txt                per frame one row-major 4x4 camera-to-world pose, world frame
+OUT/agent_<i>/test/results/, test/traj.txt   held-out test views of the agent (`synth.test_views`):
+                                      the same files, at poses off its path; never given to an agent
 OUT/contact_sheet.png, OUT/trajectories_topview.png
 
 Depth that cannot be stored (10 m and beyond: 65535 / 6553.5 = 10.0) is written as 0 (invalid)
@@ -32,6 +34,8 @@ MIN_SIZE = (32, 24)
 MAX_SIZE = (4096, 4096)
 SAMPLES_PER_AGENT = 4  # frames per agent on the contact sheet
 _CHUNK = 25  # frames per rendering task
+TEST_VIEWS = 20  # held-out test views per agent (the default)
+_TEST_FOLDER = "test"
 _OWNED = ("manifest.json", "contact_sheet.png", "trajectories_topview.png")
 
 
@@ -88,7 +92,8 @@ def is_synth_output(folder: Path) -> bool:
         return False
 
 
-def matches_manifest(out_dir: Path, *, agents: int, frames: int, width: int, height: int, seed: int, depth_noise: bool) -> bool:
+def matches_manifest(out_dir: Path, *, agents: int, frames: int, width: int, height: int, seed: int, depth_noise: bool,
+                     test_views: int = TEST_VIEWS) -> bool:
     """True when `out_dir` holds a complete synth output made with exactly these settings (for reuse)."""
     path = Path(out_dir) / "manifest.json"
     if not path.is_file():
@@ -97,7 +102,8 @@ def matches_manifest(out_dir: Path, *, agents: int, frames: int, width: int, hei
         m = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    wanted = {"format": "coko-synth", "seed": seed, "width": width, "height": height, "frames": frames, "depth_noise": depth_noise}
+    wanted = {"format": "coko-synth", "seed": seed, "width": width, "height": height, "frames": frames, "depth_noise": depth_noise,
+              "test_views": test_views}
     return all(m.get(k) == v for k, v in wanted.items()) and len(m.get("agents", [])) == agents
 
 
@@ -124,6 +130,7 @@ class _Chunk:
     poses: np.ndarray  # [stop - start, 4, 4]
     results: Path
     samples: tuple[int, ...]  # frame indices to hand back for the contact sheet
+    noise_stream: int = 3  # random stream of the depth noise: the agent's frames and its test views differ
 
 
 _WORKER_RENDERER = None  # the Renderer of a worker process, made once by _init_worker
@@ -153,7 +160,7 @@ def _render_chunk(chunk: _Chunk, renderer=None, on_frame=None) -> list[tuple[int
     for i, T_wc in zip(range(chunk.start, chunk.stop), chunk.poses):
         rgb, depth, hits = renderer.render(T_wc)
         if chunk.depth_noise:
-            depth = corrupt(depth, hits.cos_incidence, np.random.default_rng([chunk.seed, 3, chunk.agent, i]))
+            depth = corrupt(depth, hits.cos_incidence, np.random.default_rng([chunk.seed, chunk.noise_stream, chunk.agent, i]))
         depth_png = encode_depth(depth)
         # cv2 reports failure only by returning False: raise rather than leave a missing frame.
         for name, image, params in ((f"frame{i:06d}.jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95]),
@@ -182,6 +189,7 @@ def generate_dataset(
     depth_noise: bool = False,
     progress: bool = True,
     *,
+    test_views: int = TEST_VIEWS,
     workers: int | None = None,
 ) -> SynthSummary:
     """Render `agents` RGB-D sequences of `frames` frames of the procedural room for `seed`.
@@ -196,9 +204,12 @@ def generate_dataset(
     from cokoslam.synth.plots import contact_sheet, topview
     from cokoslam.synth.render import Camera, Renderer
     from cokoslam.synth.scene import build_scene
+    from cokoslam.synth.test_views import plan_test_views
 
     out_dir = Path(out_dir)
     _check_args(out_dir, agents, frames, width, height, seed, workers)
+    if not _is_int(test_views) or test_views < 0:
+        raise ValueError(f"test_views must be a non-negative integer, got {test_views!r}")
     t0 = time.perf_counter()
     if out_dir.is_dir():
         _clear_previous(out_dir)
@@ -208,7 +219,7 @@ def generate_dataset(
     camera = Camera.for_size(width, height)
     paths = plan_paths(scene, agents, frames, seed)
     sample_ids = tuple(int(i) for i in np.unique(np.linspace(0, frames - 1, SAMPLES_PER_AGENT).round()))
-    chunks = []
+    chunks, tests = [], []
     for agent, path in enumerate(paths):
         folder = out_dir / f"agent_{agent}"
         (folder / "results").mkdir(parents=True)
@@ -217,10 +228,18 @@ def generate_dataset(
             stop = min(frames, start + _CHUNK)
             chunks.append(_Chunk(int(seed), int(width), int(height), bool(depth_noise), agent, start, stop,
                                  path.poses[start:stop], folder / "results", sample_ids))
+        tv = plan_test_views(scene, path.poses, int(test_views), int(seed), agent)
+        tests.append(tv)
+        if len(tv.poses):
+            (folder / _TEST_FOLDER / "results").mkdir(parents=True)
+            np.savetxt(folder / _TEST_FOLDER / "traj.txt", tv.poses.reshape(-1, 16), fmt="%.9e")
+            chunks.append(_Chunk(int(seed), int(width), int(height), bool(depth_noise), agent, 0, len(tv.poses),
+                                 tv.poses, folder / _TEST_FOLDER / "results", (), noise_stream=4))
+    total = agents * frames + sum(len(tv.poses) for tv in tests)
 
-    n_workers = _auto_workers(agents * frames) if workers is None else int(workers)
+    n_workers = _auto_workers(total) if workers is None else int(workers)
     samples = []
-    with tqdm(total=agents * frames, desc="coko synth", unit="frame", disable=not progress) as bar:
+    with tqdm(total=total, desc="coko synth", unit="frame", disable=not progress) as bar:
         renderer = Renderer(scene, camera)
         if n_workers == 1:
             for chunk in chunks:
@@ -252,8 +271,12 @@ def generate_dataset(
         "depth_scale": DEPTH_SCALE,
         "frames": int(frames),
         "depth_noise": bool(depth_noise),
+        "test_views": int(test_views),
         "agents": [
-            {"id": a, "folder": f"agent_{a}", "T_world_first": p.poses[0].tolist()} for a, p in enumerate(paths)
+            {"id": a, "folder": f"agent_{a}", "T_world_first": p.poses[0].tolist(),
+             **({"test_folder": f"agent_{a}/{_TEST_FOLDER}", "test_source_frames": tv.source_frames.tolist(),
+                 "test_coverage": np.round(tv.coverage, 3).tolist()} if len(tv.poses) else {})}
+            for a, (p, tv) in enumerate(zip(paths, tests))
         ],
         "scene": scene.describe(),
     }
