@@ -11,7 +11,7 @@ from cokoslam.errors import CokoError, DatasetError
 
 
 def test_registry_is_a_plain_dict():
-    assert list(DATASETS) == ["replica_multiagent", "aria_multiagent", "tum", "icl", "pose_txt", "folder"]
+    assert list(DATASETS) == ["replica_multiagent", "aria_multiagent", "tum", "icl", "pose_txt", "folder", "rosbag"]
     assert known_kinds().startswith("auto, replica_multiagent")
 
 

@@ -188,7 +188,7 @@ def load_configured_dataset(cfg: CokoConfig):
 
     if cfg.dataset.path is None:
         raise ValueError("no dataset: pass --dataset PATH or set dataset.path in the config")
-    kwargs = {} if cfg.dataset.depth_scale is None else {"depth_scale": cfg.dataset.depth_scale}
+    kwargs = cfg.dataset.loader_kwargs()
     return load_dataset(cfg.dataset.kind, cfg.dataset.path, resize=cfg.dataset.resize, stride=cfg.dataset.stride,
                         frame_limit=cfg.dataset.frame_limit, split_agents=cfg.dataset.split_agents,
                         split_overlap=cfg.dataset.split_overlap, **kwargs)

@@ -299,22 +299,50 @@ def synth(
 
 @dataset_app.command("info")
 def dataset_info(
-    path: Annotated[Path, typer.Argument(help="Dataset folder.")],
+    path: Annotated[Path, typer.Argument(help="Dataset folder, ROS bag (.bag, .mcap, ROS 2 bag folder) or folder of bags.")],
     kind: Annotated[str, typer.Option(help="Loader name, or auto to detect it.")] = "auto",
     resize: Annotated[Optional[str], typer.Option(help="Downscale to WIDTHxHEIGHT.")] = None,
     stride: Annotated[int, typer.Option(min=1, help="Use every k-th frame.")] = 1,
     frame_limit: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per agent.")] = None,
     depth_scale: Annotated[Optional[float], typer.Option(help="Raw depth units per metre (overrides the loader's).")] = None,
     intrinsics: Annotated[Optional[str], typer.Option(help="fx,fy,cx,cy for folders that ship none.")] = None,
+    option: Annotated[
+        Optional[list[str]],
+        typer.Option("--option", "-o", help="Loader option KEY=VALUE (repeatable, YAML value), e.g. rgb_topic=/camera/color/image_raw."),
+    ] = None,
 ) -> None:
-    """Summarise a dataset: agents, frames, intrinsics, depth range, ground truth.
+    """Summarise a dataset: agents, frames, intrinsics, depth range, ground truth. For a ROS bag, first
+    its topics (type, count, rate, encoding, size), then the rgb/depth association per agent.
 
     Example: coko dataset info ../shared/data/icl_livingroom1_micro --resize 160x120
-    """
-    from cokoslam.datasets import describe, load_dataset
 
-    ds = load_dataset(kind, path, resize=resize, stride=stride, frame_limit=frame_limit, **_loader_kwargs(depth_scale, intrinsics))
+    Example: coko dataset info my.bag -o gt_frame=camera_color_optical_frame
+    """
+    from cokoslam.datasets import describe, detect_kind, load_dataset
+
+    kwargs = {**_loader_kwargs(depth_scale, intrinsics), **_loader_options(option)}
+    if (detect_kind(path) if kind == "auto" else kind) == "rosbag":
+        from cokoslam.datasets import rosbag
+
+        inventories = rosbag.scan_bags(path, kwargs.get("bags"))
+        for inventory in inventories:
+            typer.echo(rosbag.format_inventory(inventory))
+        kwargs["inventories"] = inventories
+        kind = "rosbag"
+    ds = load_dataset(kind, path, resize=resize, stride=stride, frame_limit=frame_limit, **kwargs)
     typer.echo(describe(ds))
+
+
+def _loader_options(options: list[str] | None) -> dict:
+    import yaml
+
+    kwargs: dict = {}
+    for item in options or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise typer.BadParameter(f"--option expects KEY=VALUE, got {item!r}")
+        kwargs[key.strip()] = yaml.safe_load(value)
+    return kwargs
 
 
 def _loader_kwargs(depth_scale: float | None, intrinsics: str | None) -> dict:

@@ -19,15 +19,53 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+TopicNames = str | list[str] | None
+
+
+class RosbagConfig(Section):
+    """Options of the `rosbag` kind (ROS 1 .bag, ROS 2 sqlite3 / MCAP; cokoslam.datasets.rosbag). A topic
+    option is one name, or a list with one name per agent; null: auto-detected when unambiguous."""
+
+    rgb_topic: TopicNames = Field(None, description="colour topic(s): sensor_msgs/Image rgb8, bgr8, rgba8, bgra8, mono8 or CompressedImage JPEG/PNG")
+    depth_topic: TopicNames = Field(None, description="depth topic(s): Image 16UC1 (mm, or raw / dataset.depth_scale) or 32FC1 (m), or CompressedImage compressedDepth")
+    camera_info_topic: TopicNames = Field(None, description="sensor_msgs/CameraInfo topic(s) for the intrinsics (null: the one beside the colour topic)")
+    intrinsics: tuple[float, float, float, float] | None = Field(None, description="[fx, fy, cx, cy] of the colour images at their stored size, instead of CameraInfo")
+    gt_topic: TopicNames = Field(None, description="ground truth: a PoseStamped or Odometry topic (no leading / = inside each agent's namespace), or the TF topic with gt_frame (null: /tf)")
+    gt_frame: TopicNames = Field(None, description="ground truth from TF: the camera's (optical) child frame(s)")
+    gt_parent_frame: str | None = Field(None, description="TF frame the gt_frame chain starts from (null: the root of its tree)")
+    max_dt: float = Field(0.02, gt=0, description="seconds: rgb/depth pairs are matched by header stamp, nearest first, within this")
+    pose_max_dt: float = Field(0.05, gt=0, description="seconds: a frame keeps ground truth only with a sample this close (others are dropped)")
+    bags: list[str] | None = Field(None, description="bags inside dataset.path, one or more agents each (null: dataset.path is a bag, or every bag in that folder)")
+
+    def loader_kwargs(self) -> dict:
+        """The options that differ from the defaults, as the loader's keyword arguments."""
+        kwargs = {k: v for k, v in self.model_dump(exclude_defaults=True).items() if k != "intrinsics"}
+        if self.intrinsics is not None:
+            kwargs.update(zip(("fx", "fy", "cx", "cy"), self.intrinsics))
+        return kwargs
+
+
 class DatasetConfig(Section):
-    kind: str = Field("auto", description="dataset loader (replica_multiagent, aria_multiagent, tum, icl, pose_txt, folder) or auto")
-    path: str | None = Field(None, description="dataset folder; the CLI's --dataset overrides it")
+    kind: str = Field("auto", description="dataset loader (replica_multiagent, aria_multiagent, tum, icl, pose_txt, folder, rosbag) or auto")
+    path: str | None = Field(None, description="dataset folder or ROS bag; the CLI's --dataset overrides it")
     resize: tuple[int, int] | None = Field(None, description="downscale frames to [width, height] (intrinsics adjusted)")
     stride: int = Field(1, ge=1, description="use every k-th frame")
     frame_limit: int | None = Field(None, ge=1, description="use at most this many frames per agent (after stride)")
     depth_scale: float | None = Field(None, gt=0, description="override the loader's depth scale (raw units per metre)")
     split_agents: int = Field(1, ge=1, description="make one recorded sequence this many agents on overlapping stretches, each at its own origin")
     split_overlap: float = Field(0.3, ge=0, lt=1, description="fraction of each split agent's frames shared with the next")
+    rosbag: RosbagConfig = Field(default_factory=RosbagConfig, description="options of the rosbag kind")
+
+    @model_validator(mode="after")
+    def _rosbag_options_need_rosbag(self) -> "DatasetConfig":
+        if self.kind not in ("auto", "rosbag") and self.rosbag.loader_kwargs():
+            raise ValueError(f"dataset.rosbag options apply to kind rosbag (or auto), not {self.kind}")
+        return self
+
+    def loader_kwargs(self) -> dict:
+        """Keyword arguments for `load_dataset` beyond path, kind and the load options."""
+        kwargs = {} if self.depth_scale is None else {"depth_scale": self.depth_scale}
+        return {**kwargs, **self.rosbag.loader_kwargs()}
 
 
 class AgentConfig(Section):
