@@ -252,12 +252,33 @@ def run_agents_locally(cfg: CokoConfig, out_dir: Path, progress: bool = True) ->
     return rows
 
 
+def _cell_magic_bytes(run_dir: Path) -> dict | None:
+    """MAGiC-SLAM's bytes of a cell whose metrics.json predates bytes.magic_equivalent: computed once
+    from its run folder (config, dataset, store) and kept in RUN/magic_bytes.json; None (with a
+    warning) when the folder cannot give it."""
+    from cokoslam.evaluation.magic_bytes import magic_equivalent_of_run
+
+    cached = run_dir / "magic_bytes.json"
+    if cached.is_file():
+        return _read_json(cached)
+    if not (run_dir / "config.yaml").is_file() or not (run_dir / "store").is_dir():
+        log.warning("cell %s: no config.yaml or store/: MAGiC-SLAM's bytes not counted", run_dir.name)
+        return None
+    try:
+        entry = magic_equivalent_of_run(run_dir)
+    except (CokoError, OSError, ValueError) as exc:
+        log.warning("cell %s: MAGiC-SLAM's bytes not counted (%s)", run_dir.name, exc)
+        return None
+    write_atomic(cached, json.dumps(entry, indent=1).encode())
+    return entry
+
+
 def run_ablation(cfg_source: str, overrides: list[str], out: Path, modes: tuple[str, ...] = MODES, report_only: bool = False,
                  progress: bool = True, cells: list[str] | None = None) -> list[dict]:
     """Run (or read back) the cells of the grid (`cells`: a subset by name, run in that order), then
     write ablation.json and ablation.md over every cell of the grid that has results."""
     from cokoslam.config import load_config
-    from cokoslam.evaluation.ablation import cell_record, format_ablation, grid, select_cells
+    from cokoslam.evaluation.ablation import cell_record, format_ablation, grid, magic_entry, select_cells
 
     out.mkdir(parents=True, exist_ok=True)
     todo = select_cells(grid(modes), cells)
@@ -273,7 +294,8 @@ def run_ablation(cfg_source: str, overrides: list[str], out: Path, modes: tuple[
         if not metrics_path.is_file():
             log.warning("cell %s: no %s (not run); left out of the table", cell.name, metrics_path)
             continue
-        records.append(cell_record(cell, json.loads(metrics_path.read_text())))
+        metrics = json.loads(metrics_path.read_text())
+        records.append(cell_record(cell, metrics, None if magic_entry(metrics) else _cell_magic_bytes(out / cell.name)))
     write_atomic(out / "ablation.json", json.dumps(records, indent=1).encode())
     write_atomic(out / "ablation.md", format_ablation(records).encode())
     print(format_ablation(records))

@@ -25,19 +25,23 @@ def test_grid_is_the_papers_twelve_cells_and_their_configs_resolve():
         grid(("rd", "mesh"))
 
 
-def _metrics(bytes_sent: dict, keyframes: dict, merged: list, psnr: float, rpe: dict | None = None) -> dict:
-    return {"agents": {a: {"bytes_sent": b, "keyframes": keyframes[a], "gaussians_sent": b // 56,
-                           "bytes_by_kind": {"submap": b - 100_000, "heartbeat": 100_000}} for a, b in bytes_sent.items()},
-            "merge": {"merged_agents": merged, "relative_pose_error": rpe or {}}, "render": {"train": {"psnr": psnr}}}
+def _metrics(bytes_sent: dict, keyframes: dict, merged: list, psnr: float, rpe: dict | None = None, magic: dict | None = None) -> dict:
+    m = {"agents": {a: {"bytes_sent": b, "keyframes": keyframes[a], "gaussians_sent": b // 56,
+                        "bytes_by_kind": {"submap": b - 100_000, "heartbeat": 100_000}} for a, b in bytes_sent.items()},
+         "merge": {"merged_agents": merged, "relative_pose_error": rpe or {}}, "render": {"train": {"psnr": psnr}}}
+    if magic is not None:  # evaluation.magic_bytes' entry, the parts the table reads
+        m["bytes"] = {"magic_equivalent": {"total": sum(magic.values()), "agents": {a: {"bytes": b} for a, b in magic.items()}}}
+    return m
 
 
 def test_tables_are_remade_from_saved_cells_without_running(tmp_path):
     saved = {
         Cell("pcd", False, False): _metrics({"0": 4_000_000, "1": 6_000_000}, {"0": 30, "1": 30}, [0, 1], 34.0,
-                                            {"1": {"trans_cm": 1.25, "rot_deg": 0.5}}),
+                                            {"1": {"trans_cm": 1.25, "rot_deg": 0.5}}, magic={"0": 20_000_000, "1": 30_000_000}),
         Cell("cd", True, True): _metrics({"0": 200_000, "1": 200_000}, {"0": 20, "1": 15}, [0, 1], 23.0,
                                          {"1": {"trans_cm": 610.0, "rot_deg": 179.0}}),
-        Cell("rd", True, True): _metrics({"0": 300_000, "1": 200_000}, {"0": 20, "1": 15}, [0], 31.5),
+        Cell("rd", True, True): _metrics({"0": 300_000, "1": 200_000}, {"0": 20, "1": 15}, [0], 31.5,
+                                         magic={"0": 6_000_000, "1": 4_000_000}),
     }
     for cell, m in saved.items():
         (tmp_path / cell.name).mkdir()
@@ -50,8 +54,12 @@ def test_tables_are_remade_from_saved_cells_without_running(tmp_path):
     assert rd["merged"] is False and pcd["merged"] is True and rd["psnr"] == 31.5
     assert json.loads((tmp_path / "ablation.json").read_text()) == records
     table = (tmp_path / "ablation.md").read_text()
-    assert "| rd | on | on | 0.30 | 0.20 | 0.50 | 5.0% | 0.30 | 3.1% | 20 | 15 | 31.50 | no |" in table
-    assert "| pcd | off (every 5th) | off | 4.00 | 6.00 | 10.00 | 100.0% | 9.80 | 100.0% |" in table
+    # MAGiC's code: the cell's own content as MAGiC-SLAM sends it, then MB total over pcd -K -C's (50 MB).
+    assert "| rd | on | on | 0.30 | 0.20 | 0.50 | 5.0% | 0.30 | 3.1% | 10.00 | 1.0% | 20 | 15 | 31.50 | no |" in table
+    assert "| pcd | off (every 5th) | off | 4.00 | 6.00 | 10.00 | 100.0% | 9.80 | 100.0% | 50.00 | 20.0% |" in table
+    assert "| cd | on | on | 0.20 | 0.20 | 0.40 | 4.0% | 0.20 | 2.0% | - | 0.8% |" in table  # no entry, no run folder
+    assert pcd["magic_bytes_per_agent"] == {"0": 20_000_000, "1": 30_000_000} and cd["magic_bytes_per_agent"] is None
+    assert "MB as MAGiC's code" in table and "vs MAGiC's code -K -C" in table
     assert pcd["rpe_max"] == {"trans_cm": 1.25, "rot_deg": 0.5} and rd["rpe_max"] is None
     assert table.count("| yes (1.2 cm, 0.5°) |") == 1 and "| wrongly (610.0 cm, 179.0°) |" in table
     assert format_ablation([]).startswith("# Ablation")

@@ -40,9 +40,16 @@ def grid(modes: tuple[str, ...] = MODES) -> list[Cell]:
     return [Cell(m, k, c) for m in modes for k in (True, False) for c in (True, False)]
 
 
-def cell_record(cell: Cell, metrics: dict) -> dict:
-    """One row of ablation.json (DESIGN §10) from a cell's metrics.json."""
+def magic_entry(metrics: dict) -> dict | None:
+    """metrics bytes.magic_equivalent (`evaluation.magic_bytes`), or None for metrics made before it."""
+    return (metrics.get("bytes") or {}).get("magic_equivalent")
+
+
+def cell_record(cell: Cell, metrics: dict, magic: dict | None = None) -> dict:
+    """One row of ablation.json (DESIGN §10) from a cell's metrics.json; `magic` (a
+    `magic_bytes.magic_equivalent` entry) for metrics.json files that lack bytes.magic_equivalent."""
     agents = metrics["agents"]
+    magic = magic_entry(metrics) or magic
     return {
         "mode": cell.mode,
         "keyframing": cell.keyframing,
@@ -52,6 +59,8 @@ def cell_record(cell: Cell, metrics: dict) -> dict:
         "gaussians_per_agent": {a: int(v["gaussians_sent"]) for a, v in agents.items()},
         # Submap messages alone: heartbeats (1 Hz) grow with wall time, not with the map.
         "submap_bytes_per_agent": {a: int((v.get("bytes_by_kind") or {}).get("submap", v["bytes_sent"])) for a, v in agents.items()},
+        # The same submaps counted as MAGiC-SLAM's release code sends them (torch.save of its submap dict).
+        "magic_bytes_per_agent": None if magic is None else {a: int(v["bytes"]) for a, v in magic["agents"].items()},
         "psnr": metrics["render"]["train"]["psnr"],
         "merged": sorted(int(a) for a in agents) == sorted(metrics["merge"]["merged_agents"]),
         # The worst agent's relative-pose error in the merged frame: "merged" alone cannot tell a right merge from a wrong one.
@@ -92,16 +101,24 @@ def _total_mb(rec: dict, key: str = "bytes_per_agent") -> float:
     return sum(rec.get(key, rec["bytes_per_agent"]).values()) / 1e6
 
 
+def _magic_mb(rec: dict | None) -> float | None:
+    magic = None if rec is None else rec.get("magic_bytes_per_agent")
+    return None if magic is None else sum(magic.values()) / 1e6
+
+
 def format_ablation(records: list[dict]) -> str:
     """The paper's ablation table: MB per agent for every cell, plus keyframes, PSNR and whether it merged.
 
-    The ratio column is against pcd without keyframing or compaction (the MAGiC-SLAM-like cell)."""
+    The ratio columns are against pcd without keyframing or compaction (the MAGiC-SLAM-like cell):
+    our bytes to that cell's bytes, and our bytes to that cell's content counted as MAGiC-SLAM's
+    release code sends it (its torch.save size, `evaluation.magic_bytes`)."""
     if not records:
         return "# Ablation\n\n(no cells have results yet)\n"
     agents = sorted({a for r in records for a in r["bytes_per_agent"]}, key=int)
     base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
     head = ["mode", "keyframing", "compaction", *[f"MB agent {a}" for a in agents], "MB total", "vs pcd -K -C",
-            "MB submaps", "submaps vs pcd -K -C", *[f"KF agent {a}" for a in agents], "PSNR [dB]", "merged"]
+            "MB submaps", "submaps vs pcd -K -C", "MB as MAGiC's code", "vs MAGiC's code -K -C",
+            *[f"KF agent {a}" for a in agents], "PSNR [dB]", "merged"]
     lines = ["# Ablation: bytes per agent by transmission mode, keyframing and compaction", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in records:
@@ -109,12 +126,18 @@ def format_ablation(records: list[dict]) -> str:
         sub = "submap_bytes_per_agent"
         sub_ratio = f"{_total_mb(r, sub) / _total_mb(base, sub):.1%}" if base is not None and _total_mb(base, sub) > 0 else "-"
         psnr = "-" if r["psnr"] is None else f"{r['psnr']:.2f}"
+        magic, magic_base = _magic_mb(r), _magic_mb(base)
+        magic_ratio = f"{_total_mb(r) / magic_base:.1%}" if magic_base else "-"
         row = [r["mode"], "on" if r["keyframing"] else "off (every 5th)", "on" if r["compaction"] else "off",
                *[f"{r['bytes_per_agent'].get(a, 0) / 1e6:.2f}" for a in agents], f"{_total_mb(r):.2f}", ratio,
-               f"{_total_mb(r, sub):.2f}", sub_ratio,
+               f"{_total_mb(r, sub):.2f}", sub_ratio, "-" if magic is None else f"{magic:.2f}", magic_ratio,
                *[str(r["keyframes_per_agent"].get(a, "-")) for a in agents], psnr, _merged_cell(r)]
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "MB = payload + framing of every message an agent sent (submaps, done, heartbeats); MB submaps = the submap "
-              "messages alone (heartbeats, 1 Hz, grow with wall time, not with the map). PSNR: the merged map at the keyframes "
+              "messages alone (heartbeats, 1 Hz, grow with wall time, not with the map). MB as MAGiC's code: the cell's submaps (same Gaussians, "
+              "keyframes and frames) counted as MAGiC-SLAM's release code sends them: the torch.save (legacy) length of its submap "
+              "dict, with training state, Adam moments where it keeps them, every frame's pose and the anchor frame's float64 "
+              "point cloud (`evaluation.magic_bytes`); vs MAGiC's code -K -C: MB (all messages) over that figure of the pcd "
+              "every-5th no-compaction cell. PSNR: the merged map at the keyframes "
               "(training views). merged: every agent in one map; in brackets the worst relative-pose error against ground truth (\"wrongly\" beyond 5 cm or 2 degrees). Each cell's run folder holds its full report.md."]
     return "\n".join(lines) + "\n"

@@ -94,6 +94,44 @@ def rpe_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
     return headers, rows
 
 
+def bytes_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
+    """Our bytes beside MAGiC-SLAM's for the same submaps, counted as its release code sends them
+    (metrics bytes.magic_equivalent, `evaluation.magic_bytes`); no rows when the metrics lack it."""
+    headers = ["agent", "MB sent (all messages)", "MB submaps", "MB as MAGiC-SLAM's code sends them", "sent / MAGiC"]
+    magic = (metrics.get("bytes") or {}).get("magic_equivalent") or {}
+    agents = metrics.get("agents", {})
+    rows = []
+    for key in sorted(magic.get("agents", {}), key=int):
+        a, m = agents.get(key, {}), magic["agents"][key]
+        sent, submaps = a.get("bytes_sent"), m.get("ours_submap_bytes")
+        rows.append([key, _num(None if sent is None else sent / 1e6), _num(None if submaps is None else submaps / 1e6),
+                     _num(m["bytes"] / 1e6), f"{sent / m['bytes']:.1%}" if sent is not None and m["bytes"] else "-"])
+    if len(rows) > 1:
+        sent = sum(int(agents.get(k, {}).get("bytes_sent") or 0) for k in magic["agents"])
+        total = int(magic.get("total") or 0)
+        rows.append(["all", _num(sent / 1e6), "", _num(total / 1e6), f"{sent / total:.1%}" if total else "-"])
+    return headers, rows
+
+
+def magic_submap_rows(metrics: dict) -> tuple[list[str], list[list[str]]]:
+    """Per submap: Gaussians, our stored bytes, MAGiC-SLAM's torch.save bytes of the same content,
+    its fields' shares and the dominant one (from metrics bytes.magic_equivalent)."""
+    headers = ["agent", "submap", "frames", "KF", "Gaussians", "anchor points", "Adam", "ours [MB]", "MAGiC code [MB]",
+               "ours / MAGiC", "MAGiC: Gaussians / train state / Adam / poses / point cloud [MB]", "dominant"]
+    magic = (metrics.get("bytes") or {}).get("magic_equivalent") or {}
+    mb = lambda b: "-" if b is None else f"{b / 1e6:.2f}"  # noqa: E731
+    rows = []
+    for key in sorted(magic.get("agents", {}), key=int):
+        for r in magic["agents"][key]["submaps"]:
+            f = r["fields"]
+            rows.append([key, str(r["submap"]), f"{r['frames'][0]}-{r['frames'][1]}", str(r["keyframes"]), f"{r['gaussians']:,}",
+                         f"{r['point_cloud_points']:,}", "yes" if r["adam_moments"] else "no", mb(r["ours"]), mb(r["magic"]),
+                         "-" if r["ours"] is None else f"{r['ours'] / r['magic']:.1%}",
+                         " / ".join(mb(f[k]) for k in ("gaussians", "training_state", "optimizer", "poses", "point_cloud")),
+                         r["dominant"]])
+    return headers, rows
+
+
 def merge_lines(metrics: dict) -> list[str]:
     merge = metrics.get("merge", {})
     lines = [
@@ -134,6 +172,9 @@ def _text(headers: list[str], rows: list[list[str]]) -> str:
 def format_table(metrics: dict) -> str:
     """The report's tables as aligned plain text, for printing to a terminal."""
     parts = [_header(metrics), "", _text(*agent_rows(metrics))]
+    headers, rows = bytes_rows(metrics)
+    if rows:
+        parts += ["", _text(headers, rows)]
     headers, rows = render_rows(metrics)
     if rows:
         parts += ["", _text(headers, rows)]
@@ -150,6 +191,13 @@ def write_report(metrics: dict, run_dir: Path) -> Path:
     run_dir = Path(run_dir)
     md = [f"# Coko-SLAM run {metrics.get('run_id', run_dir.name)}", "", _header(metrics), "", "## Agents", "",
           _markdown(*agent_rows(metrics)), ""]
+    headers, rows = bytes_rows(metrics)
+    if rows:
+        md += ["## Bytes: ours and MAGiC-SLAM's for the same submaps", "", _markdown(headers, rows), "",
+               "MAGiC-SLAM's bytes: the length of `torch.save` (legacy format, as its release code writes the submaps it "
+               "sends) of its submap dict built from our submaps' content (Gaussians, training state, Adam moments when "
+               "closed on a keyframe, every frame's pose, the anchor frame's float64 point cloud); measured in memory, "
+               "never sent or stored. Per submap:", "", _markdown(*magic_submap_rows(metrics)), ""]
     headers, rows = render_rows(metrics)
     md += ["## Rendering", ""]
     md += [_markdown(headers, rows), ""] if rows else ["not evaluated", ""]

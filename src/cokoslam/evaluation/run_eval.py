@@ -53,6 +53,7 @@ from cokoslam.datasets import MultiAgentDataset, RGBDDataset, load_dataset
 from cokoslam.errors import CokoError
 from cokoslam.evaluation.image import depth_l1_cm, ms_ssim, ms_ssim_scales, psnr, ssim
 from cokoslam.evaluation.lpips import lpips_alex, lpips_status
+from cokoslam.evaluation.magic_bytes import magic_equivalent
 from cokoslam.evaluation.plots import RenderSample
 from cokoslam.evaluation.report import write_report
 from cokoslam.evaluation.trajectory import ate
@@ -686,6 +687,7 @@ def evaluate_run(
         "keyframing": cfg.keyframing.mode == "feature",
         "compaction": bool(cfg.compaction.enabled),
         "agents": agents,
+        "bytes": {"magic_equivalent": magic_equivalent(run_dir, ds, messages)},  # MAGiC-SLAM's torch.save size of our submaps
         "merge": merge,
         "render": render,
         "timing_s": _timing(server, timings, time.perf_counter() - t0),
