@@ -585,6 +585,14 @@ def test_agent_on_mcap_and_ros1_bags_matches_the_folder_loader(tmp_path, icl_roo
     ate = {}
     for name, overrides in runs.items():
         cfg = load_config("icl", common + overrides)
+        if name != "folder":  # the same frames, intrinsics and ground truth as the folder loader's
+            seq = load_dataset("rosbag", cfg.dataset.path, resize=cfg.dataset.resize, frame_limit=30,
+                               **cfg.dataset.loader_kwargs()).agents[0]
+            reference = load_dataset("icl", icl_root, resize=cfg.dataset.resize, frame_limit=30).agents[0]
+            assert_same_frames(seq, Frames(f.rgb, f.depth_raw, f.camera, f.poses, reference))
+            np.testing.assert_allclose(seq.gt_poses, reference.gt_poses, atol=1e-9)
         ate[name] = run_agents_locally(cfg, tmp_path / f"run_{name}", progress=False)[0]["ate_rmse_cm"]
     assert ate["folder"] < 3.0, ate
+    # Measured 0.231 / 0.249 / 0.248 cm: the agent itself is not bit-reproducible across runs here
+    # (the mcap and ros1 runs, on identical frames, differ by up to 0.9 mm in position).
     assert abs(ate["mcap"] - ate["folder"]) < 0.1 and abs(ate["ros1"] - ate["folder"]) < 0.1, ate
