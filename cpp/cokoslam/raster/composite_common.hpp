@@ -1,4 +1,5 @@
-// Pieces shared by the forward and backward compositing kernels (internal to cpp/cokoslam/raster).
+// Pieces shared by the forward and backward compositing kernels (internal to cpp/cokoslam/raster);
+// the per-pixel alpha itself is in composite_alpha.hpp.
 #pragma once
 #include <omp.h>
 

@@ -6,6 +6,7 @@
 #include <cmath>
 #include <vector>
 
+#include "cokoslam/raster/composite_alpha.hpp"
 #include "cokoslam/raster/threads.hpp"
 
 namespace coko::raster {
@@ -82,7 +83,10 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const doub
       spans[2 * k] = lo, spans[2 * k + 1] = hi;
     }
   }
-  const double amin = p.alpha_min, amax = p.alpha_max, tmin = p.transmittance_min;
+  // The shared rule (composite_alpha.hpp) in float64 even for float32 inputs (the sums run over
+  // many pixels): for float32 the alphas are the float64 ones of the same splats, equal to the
+  // forward's up to float32 rounding, not bit for bit.
+  const AlphaRule<double> rule(p);
   for (int v = rect.y0; v <= y1; ++v) {
     if (v % step) continue;
     const int r = v - rect.y0;
@@ -97,13 +101,12 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const doub
         const int32_t id = bins.tile_gauss[start + row_list[base + q]];
         const Splat<S>& e = splats[id];
         const double dx = double(u) - double(e.mx), dy = double(v) - double(e.my);
-        const double sigma = 0.5 * (double(e.a) * dx * dx + double(e.c) * dy * dy) + double(e.b) * dx * dy;
-        const double og = double(e.op) * std::exp(-sigma);
-        const bool capped = !(og < amax);
-        const double alpha = capped ? amax : og;
-        if (alpha < amin) continue;
-        const double t_next = T * (1.0 - alpha);
-        if (t_next <= tmin) break;
+        const PixelAlpha<double, 1> pa = rule.eval<1>(double(e.a), double(e.b), double(e.c), double(e.op), dx, dy);
+        const bool capped = !(pa.og < rule.alpha_max);
+        const double alpha = pa.alpha;
+        if (!rule.counts(alpha)) continue;  // alpha is never NaN (the cap catches og = NaN)
+        const double t_next = rule.next_T(T, alpha);
+        if (rule.stops(t_next)) break;
         const double ka = capped ? 0.0 : alpha;
         hits.push_back({id, alpha, T, ka * (double(e.a) * dx + double(e.b) * dy), ka * (double(e.c) * dy + double(e.b) * dx)});
         T = t_next;

@@ -11,6 +11,7 @@
 #include <cstring>
 #include <vector>
 
+#include "cokoslam/raster/composite_alpha.hpp"
 #include "cokoslam/raster/lanes.hpp"
 #include "cokoslam/raster/simd_dispatch.hpp"
 
@@ -91,7 +92,7 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
     scratch.k_last[ch] = k_last;
     tile_last = std::max(tile_last, k_last);
   }
-  const S alpha_min = S(p.alpha_min), alpha_max = S(p.alpha_max);
+  const AlphaRule<S> rule(p);
   constexpr int kBatch = TileBatch<S>::kSize;
   TileBatch<S>& batch = scratch.batch;
   for (int b0 = tile_last < 0 ? -1 : tile_last / kBatch * kBatch; b0 >= 0; b0 -= kBatch) {
@@ -123,15 +124,12 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
         for (; j >= 0; --j) {
           const int kb = entries[j];
           const Splat<S>& e = batch.sp[kb];
-          // Same expressions as fwd_tile: the alphas (and every skip decision) match bit for bit.
+          // The same call as in fwd_tile: the alphas (and every skip decision) match bit for bit.
           const S dy = S(v) - e.my;
-          const S cdy2 = e.c * dy * dy;
           const V dx = px - e.mx;
-          const V sigma = S(0.5) * (e.a * dx * dx + cdy2) + e.b * dx * dy;
-          const V gauss = exp_neg_lanes<S, L>(-sigma);
-          const V og = e.op * gauss;
-          const V alpha = select(og < alpha_max, og, V{} + alpha_max);
-          const auto use = (u >= lo[kb]) & (u <= hi[kb]) & (last >= b0 + kb) & (alpha >= alpha_min);
+          const PixelAlpha<S, L> pa = rule.template eval<L>(e.a, e.b, e.c, e.op, dx, dy);
+          const V gauss = pa.gauss, og = pa.og, alpha = pa.alpha;
+          const auto use = (u >= lo[kb]) & (u <= hi[kb]) & (last >= b0 + kb) & rule.counts(alpha);
           // Lanes that do not use this entry get alpha 0: every update below is then exactly a
           // no-op for them (x * 1, 0 * c + 1 * R).
           const V au = select(use, alpha, V{});
@@ -149,7 +147,7 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
           Rd = au * e.z + one_minus * Rd;
           Ra = au + one_minus * Ra;
           // alpha = o exp(-sigma) below the cap; the cap blocks the gradient (as torch.clamp does).
-          const V v_a_live = select(use & (og <= alpha_max), v_a, V{});
+          const V v_a_live = select(use & (og <= rule.alpha_max), v_a, V{});
           S* acc = scratch.acc.data() + size_t(kb) * kSlotSize * L;
           add_lanes<S, L>(acc + kR * L, w * gr);
           add_lanes<S, L>(acc + kG * L, w * gg);

@@ -14,6 +14,7 @@
 #include <algorithm>
 #include <vector>
 
+#include "cokoslam/raster/composite_alpha.hpp"
 #include "cokoslam/raster/lanes.hpp"
 #include "cokoslam/raster/simd_dispatch.hpp"
 
@@ -56,7 +57,7 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
     const int n_px = std::min(L, rect.w - (ch % chunks_x) * L);
     LN::store(i + L, I{} + (LN::iota() >= n_px));  // lanes past the image edge start done
   }
-  const S alpha_min = S(p.alpha_min), alpha_max = S(p.alpha_max), t_min = S(p.transmittance_min);
+  const AlphaRule<S> rule(p);
   TileBatch<S>& batch = scratch.batch;
   int alive = n_chunks;
   for (int b0 = 0; b0 < count && alive > 0; b0 += TileBatch<S>::kSize) {
@@ -81,15 +82,10 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
         for (int j = 0; j < n; ++j) {
           const int kb = entries[j];
           const Splat<S>& e = batch.sp[kb];
-          const S dy = S(v) - e.my;
-          const S cdy2 = e.c * dy * dy;
-          const V dx = px - e.mx;
-          const V sigma = S(0.5) * (e.a * dx * dx + cdy2) + e.b * dx * dy;
-          const V og = e.op * exp_neg_lanes<S, L>(-sigma);
-          const V alpha = select(og < alpha_max, og, V{} + alpha_max);
-          const auto use = (u >= lo[kb]) & (u <= hi[kb]) & mask_not(done) & (alpha >= alpha_min);
-          const V t_next = T * (S(1) - alpha);
-          const auto stop = use & (t_next <= t_min);
+          const V alpha = rule.template eval<L>(e.a, e.b, e.c, e.op, px - e.mx, S(v) - e.my).alpha;
+          const auto use = (u >= lo[kb]) & (u <= hi[kb]) & mask_not(done) & rule.counts(alpha);
+          const V t_next = rule.next_T(T, alpha);
+          const auto stop = use & rule.stops(t_next);
           const auto add = use & mask_not(stop);
           const V w = select(add, alpha * T, V{});
           cr += w * e.cr;
