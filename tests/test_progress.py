@@ -2,6 +2,7 @@
 formats, and a tiny agent run that prints them to a non-terminal stream."""
 
 import io
+import json
 
 import numpy as np
 import pytest
@@ -46,6 +47,21 @@ def test_keys_are_throttled_apart_and_a_final_line_always_passes():
     assert out.getvalue().splitlines() == ["agent 0: a", "agent 1: b", "agent 0: last", "agent 1: e"]
 
 
+def test_an_unchanged_line_waits_for_the_repeat_interval():
+    clock, out = FakeClock(), io.StringIO()
+    rep = LineReporter(out, interval_s=5.0, repeat_s=60.0, clock=clock)
+    assert rep.report("server", "waiting")
+    clock.t += 10.0
+    assert not rep.report("server", "waiting")  # due, but says nothing new
+    assert rep.report("server", "registering")  # new text: at once
+    clock.t += 59.0
+    assert not rep.report("server", "registering")
+    clock.t += 1.0
+    assert rep.report("server", "registering")  # a sign of life after 60 s
+    assert rep.report("server", "registering", final=True)  # a final line always
+    assert out.getvalue().splitlines() == ["server: waiting", "server: registering", "server: registering", "server: registering"]
+
+
 def test_lazy_text_is_built_only_when_written():
     clock, out = FakeClock(), io.StringIO()
     rep = LineReporter(out, interval_s=5.0, clock=clock)
@@ -66,6 +82,8 @@ def test_default_stream_is_stderr_at_write_time(capsys):
 def test_bad_interval():
     with pytest.raises(ValueError):
         LineReporter(interval_s=-1)
+    with pytest.raises(ValueError):
+        LineReporter(repeat_s=-1)
 
 
 def test_is_terminal():
@@ -93,6 +111,9 @@ def test_agent_and_server_lines():
                        "gaussians": 51234, "seconds": 99.0, "fps": 1.2121, "eta_s": 148.5})
     assert line == "frame 120/300 (40%), 14 keyframes, 4 submaps (3 sent), 51234 G, 1.21 frame/s, 1m39s, ETA 2m28s"
     assert agent_line({}).startswith("frame 0/0, 0 keyframes")  # a partial status file does not break the launcher
+    done = agent_line({"frame": 300, "frames": 300, "first_frame": 0, "keyframes": 52, "submaps": 5, "submaps_sent": 5,
+                       "seconds": 250.0, "fps": 1.2, "eta_s": 0.0, "done": True})
+    assert done == "done, 300 frames, 52 keyframes, 5 submaps (5 sent), 1.20 frame/s in 4m10s"
 
     state = ServerState()
     state.submaps = {0: {0, 1, 2, 3}, 1: {0, 1, 2}}
@@ -136,6 +157,8 @@ def test_agent_loop_prints_lines_off_a_terminal(tiny_scene, tmp_path):
         assert line.startswith("agent 0: frame ") and "keyframes" in line and "submaps" in line, line
         assert " G, " in line and " frame/s, " in line and ", ETA " in line, line
     assert lines[-1].startswith("agent 0: done, 5 frames, ") and f"{result.submaps} submaps ({result.submaps} sent)" in lines[-1]
+    status = json.loads((tmp_path / "status.json").read_text())  # what the launcher reads
+    assert status["done"] and status["submaps_sent"] == result.submaps and "fps" in status and "eta_s" in status
     assert "\r" not in out.getvalue()  # no bar
 
 

@@ -122,7 +122,7 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
                         bar.update(tasks[i], completed=st["frame"], total=st["frames"],
                                    info=f"submap {st['submap']}, {st['keyframes']} KF, {st['gaussians']} G")
                     if lines is not None and f"agent {i}" not in finished:
-                        last = bool(st) and st["frame"] >= st["frames"]
+                        last = bool(st) and bool(st.get("done"))
                         lines.report(f"agent {i}", agent_line(st) if st else f"starting (log {logs[i]})", final=last)
                         if last:
                             finished.add(f"agent {i}")
@@ -130,7 +130,7 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
                 if sst:
                     received = sum(sst["submaps"].values())
                     bar.update(server_task, info=f"{sst['stage']}: {received} submaps, loops {sst['loops_accepted']}/{sst['loops_proposed']}")
-                    if lines is not None:
+                    if lines is not None and sst["stage"] != "finished":  # the last line comes from server.json below
                         merging = sst["stage"] == "merging" and "merging" not in finished
                         lines.report("server", server_line(sst), final=merging)
                         if merging:
@@ -147,6 +147,10 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
                     raise LaunchError(f"{proc.name} did not exit after the server finished; log {proc.log}") from None
                 if code != 0:
                     raise LaunchError(f"{proc.name} failed (exit {code}); log {proc.log}:\n{_tail(proc.log)}")
+            for i in agent_ids:  # a last line for any agent whose final status came after the last poll
+                st = _read_json(run_dir / f"agent_{i}" / "status.json")
+                if lines is not None and st and f"agent {i}" not in finished:
+                    lines.report(f"agent {i}", agent_line(st), final=True)
     finally:
         for proc in procs:
             if proc.popen.poll() is None:

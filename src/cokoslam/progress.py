@@ -22,6 +22,9 @@ from typing import TextIO
 # A 5-minute demo then prints about 60 lines per agent: often enough to see that it moves and how
 # fast, rare enough that a log of several agents stays readable.
 LINE_INTERVAL_S = 5.0
+# A line that says the same as the last one of its source (a server waiting for submaps) is
+# repeated only this often, as a sign of life.
+REPEAT_INTERVAL_S = 60.0
 
 
 def is_terminal(stream: TextIO | None) -> bool:
@@ -53,20 +56,23 @@ def rate_and_eta(done: int, total: int, elapsed_s: float) -> tuple[float | None,
 
 
 class LineReporter:
-    """Writes `key: text` lines, at most one per key every `interval_s` seconds (the first at once).
+    """Writes `key: text` lines, at most one per key every `interval_s` seconds (the first at once);
+    a text equal to the key's previous line waits `repeat_s` instead.
 
     `final=True` always writes (the last line of a source). `stream` None means sys.stderr at the
     time of writing; `clock` is injectable so tests need not wait.
     """
 
     def __init__(self, stream: TextIO | None = None, interval_s: float = LINE_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        if interval_s < 0:
-            raise ValueError(f"interval_s must be >= 0, got {interval_s}")
+                 clock: Callable[[], float] = time.monotonic, repeat_s: float = REPEAT_INTERVAL_S) -> None:
+        if interval_s < 0 or repeat_s < 0:
+            raise ValueError(f"interval_s and repeat_s must be >= 0, got {interval_s} and {repeat_s}")
         self.stream = stream
         self.interval_s = interval_s
+        self.repeat_s = repeat_s
         self.clock = clock
         self._last: dict[str, float] = {}
+        self._text: dict[str, str] = {}
 
     def due(self, key: str) -> bool:
         """Whether a line for `key` would be written now (lets a caller skip building the text)."""
@@ -78,8 +84,12 @@ class LineReporter:
         whether a line was written."""
         if not (final or self.due(key)):
             return False
-        self._last[key] = self.clock()
+        now = self.clock()
+        line = text() if callable(text) else text
+        if not final and line == self._text.get(key) and now - self._last[key] < self.repeat_s:
+            return False
+        self._last[key], self._text[key] = now, line
         stream = self.stream if self.stream is not None else sys.stderr
-        stream.write(f"{key}: {text() if callable(text) else text}\n")
+        stream.write(f"{key}: {line}\n")
         stream.flush()
         return True

@@ -86,6 +86,9 @@ def agent_line(st: dict) -> str:
     launcher prints the same line from the agents' status files."""
     frame, frames = st.get("frame", 0), st.get("frames", 0)
     fps, eta = st.get("fps"), st.get("eta_s")
+    if st.get("done"):  # after the last submap was finished and sent
+        return (f"done, {frame - st.get('first_frame', 0)} frames, {st.get('keyframes', 0)} keyframes, {st.get('submaps', 0)} submaps "
+                f"({st.get('submaps_sent', 0)} sent), {'?' if fps is None else f'{fps:.2f}'} frame/s in {format_duration(st.get('seconds'))}")
     pct = f" ({100 * frame // frames}%)" if frames else ""
     return (f"frame {frame}/{frames}{pct}, {st.get('keyframes', 0)} keyframes, {st.get('submaps', 0)} submaps "
             f"({st.get('submaps_sent', 0)} sent), {st.get('gaussians', 0)} G, "
@@ -162,10 +165,14 @@ def run_agent(
     if checkpoint:  # a kill from here on only re-sends what is unacked
         save_checkpoint(folder, checkpoint_from_agent(agent, len(seq)))
     seconds = time.perf_counter() - t0
+    fps, _ = rate_and_eta(len(seq) - start, len(seq) - start, seconds)
+    st = {**st, "frame": len(seq), "frames": len(seq), "first_frame": start, "keyframes": keyframes, "submaps": agent.n_submaps,
+          "submaps_sent": len(writer.messages), "seconds": round(seconds, 2), "fps": None if fps is None else round(fps, 3),
+          "eta_s": 0.0, "done": True}
+    if status_path is not None:
+        write_status(status_path, st)
     if lines is not None:
-        done = len(seq) - start
-        lines.report(key, f"done, {done} frames, {keyframes} keyframes, {agent.n_submaps} submaps ({len(writer.messages)} sent), "
-                          f"{done / seconds if seconds > 0 else 0:.2f} frame/s in {format_duration(seconds)}", final=True)
+        lines.report(key, agent_line(st), final=True)
 
     timestamps = [float(seq.timestamps[i]) if seq.timestamps is not None else float(i) for i in range(len(seq))]
     write_tum(folder / "trajectory.tum", timestamps, agent.poses)
