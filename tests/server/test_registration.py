@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cokoslam.geometry.se3 import rotation_angle_deg
-from cokoslam.server.registration import RegistrationParams, register
+from cokoslam.server.registration import RegistrationParams, register, register_from_guess
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
@@ -84,7 +84,7 @@ def test_icl_frames_register_without_initial_pose():
     # Hide the true relative pose behind a large extra rotation of the source cloud.
     T_hide = big_transform()
     src_hidden = src @ T_hide[:3, :3].T + T_hide[:3, 3]
-    res = register(src_hidden, tgt, RegistrationParams(ransac_iterations=50000, icp_distance=0.02, max_inlier_rmse=0.02))
+    res = register(src_hidden, tgt, RegistrationParams(ransac_iterations=50000, icp_distance=0.02))
     assert res.accepted, res.reason
     T_est = res.T_target_source @ T_hide  # maps b's camera frame into a's
     T_gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses[20]
@@ -116,3 +116,62 @@ def test_colour_check_accepts_matching_and_rejects_mismatched_colours():
     # ...and with (almost) none coloured the check cannot run: rejected, not waved through.
     bare = register(source, target, p, colors, np.full_like(colors, np.nan))
     assert not bare.accepted and "too few coloured correspondences" in bare.reason and bare.color_agreement is None
+
+
+def test_inlier_rmse_check_rejects_converged_icp_on_unrelated_dense_clouds():
+    # Two unrelated clouds dense enough that ICP always finds neighbours: ICP from a guess (the magic
+    # baseline's loop between submaps that do not overlap) converges with a fitness that passes, but
+    # its inliers sit at random within the ICP distance (RMSE ~0.74 d, chance level 0.71-0.77 d).
+    # The old absolute bound (0.01 m x scale, above the ICP distance) accepted this loop.
+    rng = np.random.default_rng(3)
+    a, b = rng.uniform(0, 1, (60000, 3)), rng.uniform(0, 1, (60000, 3))
+    p = RegistrationParams().scaled(3.0)
+    res = register_from_guess(a, b, np.eye(4), p)
+    assert res.fitness > p.min_fitness  # fitness alone would accept it
+    assert res.inlier_rmse > 0.69 * p.icp_distance
+    assert not res.accepted and res.reason.startswith("inlier RMSE"), res.reason
+
+
+def test_inlier_rmse_check_keeps_right_registrations_well_inside():
+    rng = np.random.default_rng(0)
+    target = room_cloud(rng)
+    T_true = big_transform()
+    source = (target - T_true[:3, 3]) @ T_true[:3, :3] + rng.normal(scale=0.002, size=target.shape)
+    p = RegistrationParams().scaled(3.0)
+    res = register_from_guess(source, target, T_true, p)
+    assert res.accepted, res.reason
+    assert res.inlier_rmse < 0.5 * p.max_inlier_rmse_ratio * p.icp_distance
+
+
+def _perturbed(T, cm, deg, seed):
+    r = np.random.default_rng(seed)
+    axis, direction = r.normal(size=3), r.normal(size=3)
+    P = np.eye(4)
+    P[:3, :3] = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
+    P[:3, 3] = cm / 100 * direction / np.linalg.norm(direction)
+    return P @ T
+
+
+@pytest.mark.shared_data
+def test_icl_misaligned_icp_is_rejected_by_the_inlier_rmse_check():
+    root = SHARED / "icl_livingroom1_micro"
+    if not root.is_dir():
+        pytest.skip("../shared/data/icl_livingroom1_micro not found: real-data registration test skipped")
+    from cokoslam.datasets import load_dataset
+
+    seq = load_dataset("icl", root, resize=(320, 240)).agents[0]
+    K = seq.intrinsics
+    src = backproject(seq[60].depth, K.fx, K.fy, K.cx, K.cy)
+    tgt = backproject(seq[0].depth, K.fx, K.fy, K.cx, K.cy)
+    T_gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses[60]
+    # ICP distance 4x the 5 mm fine voxel: right registrations give RMSE 0.23-0.27 d here, so the
+    # bound is lowered to 0.35 (the default 0.65 is for clouds as coarse as d, like the demo's).
+    p = RegistrationParams(icp_distance=0.02, max_inlier_rmse_ratio=0.35)
+    good = register_from_guess(src, tgt, _perturbed(T_gt, 20, 10, 1), p)
+    assert good.accepted, good.reason
+    # From 40 cm / 20 deg off, ICP converges 67 cm away with fitness 0.352 (passes 0.35) and RMSE
+    # 0.44 d; the old bound (max_inlier_rmse = 0.02 = d) accepted it.
+    bad = register_from_guess(src, tgt, _perturbed(T_gt, 40, 20, 2), p)
+    err = np.linalg.inv(T_gt) @ bad.T_target_source
+    assert np.linalg.norm(err[:3, 3]) > 0.3
+    assert not bad.accepted and "inlier RMSE" in bad.reason, bad.reason

@@ -8,6 +8,7 @@ factories do, and they pass typed scalars on.
 
 from __future__ import annotations
 
+import logging
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -194,13 +195,27 @@ class RegistrationConfig(Section):
     icp_distance: float = Field(0.005, gt=0)
     icp_iterations: int = Field(500, ge=1)
     min_fitness: float = Field(0.35, ge=0, le=1)
-    max_inlier_rmse: float = Field(0.01, gt=0)
+    max_inlier_rmse_ratio: float = Field(
+        0.65, gt=0, le=1, description="reject when ICP's inlier RMSE exceeds this fraction of icp_distance (scene-free). Inliers scattered "
+        "at random within the ICP distance give 0.71 (disc) to 0.77 (ball); measured right registrations 0.23-0.56, unrelated dense "
+        "clouds that pass the fitness test 0.69-0.74 (server/registration.py). Lower it for clouds much finer than icp_distance (ICL test: 0.35)")
     rd_min_alpha: float = Field(0.9, ge=0, le=1, description="rendered-depth clouds keep pixels with alpha above this")
     rd_views: int = Field(8, ge=1, description="rd: keyframe renders fused into a submap's cloud (1 = the anchor view only, the paper; measured: anchor-only clouds of two agents overlap too little)")
     rd_normalize_depth: bool = Field(False, description="rd: divide rendered depth by alpha (biases depth: the mapper fits the undivided depth; server/clouds.py)")
     color_check: bool = Field(True, description="reject registrations whose matched points disagree in colour (rd, pcd)")
     color_tolerance: float = Field(0.05, gt=0, description="mean absolute RGB difference under which a matched point agrees")
     min_color_agreement: float = Field(0.8, ge=0, le=1, description="fraction of matched points that must agree in colour")
+
+    max_inlier_rmse: float | None = Field(
+        None, description="deprecated, ignored: the absolute bound of older configs (0.01, above the ICP distance, so it never rejected); "
+        "kept so that their run folders still load. Use max_inlier_rmse_ratio")
+
+    @model_validator(mode="after")
+    def _warn_absolute_rmse(self):
+        if self.max_inlier_rmse is not None:
+            logging.getLogger(__name__).warning("registration.max_inlier_rmse is ignored: max_inlier_rmse_ratio (%s) bounds the RMSE",
+                                                self.max_inlier_rmse_ratio)
+        return self
 
 
 class PoseGraphConfig(Section):

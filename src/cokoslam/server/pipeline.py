@@ -100,7 +100,7 @@ def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | 
     reg = RegistrationParams(
         voxel_size=r.voxel_size, normal_radius=r.normal_radius, fpfh_radius=r.fpfh_radius, ransac_distance=r.ransac_distance,
         ransac_iterations=r.ransac_iterations, ransac_confidence=r.ransac_confidence, edge_length_ratio=r.edge_length_ratio,
-        icp_distance=r.icp_distance, icp_iterations=r.icp_iterations, min_fitness=r.min_fitness, max_inlier_rmse=r.max_inlier_rmse,
+        icp_distance=r.icp_distance, icp_iterations=r.icp_iterations, min_fitness=r.min_fitness, max_inlier_rmse_ratio=r.max_inlier_rmse_ratio,
         color_tolerance=r.color_tolerance, min_color_agreement=r.min_color_agreement, seed=cfg.seed,
     ).scaled(r.scene_scale)
     graph = PoseGraphParams(g.robust_kernel, g.kernel_scale, g.odometry_sigma_rot, g.odometry_sigma_trans, g.max_iterations)

@@ -9,6 +9,16 @@ matrix comes from the ICP correspondences (Open3D), rescaled to an effective num
 independent points so that thousands of correlated correspondences do not claim millimetre
 certainty.
 
+Inlier RMSE check: every ICP inlier lies within icp_distance d, so an absolute RMSE bound at or
+above d can never fail. The bound is a fraction of d instead (max_inlier_rmse_ratio, 0.65).
+Inliers that are near each other only by chance (ICP converged on unrelated or misaligned
+geometry) are spread over the correspondence ball: RMSE = sqrt(1/2) d = 0.71 d on a disc, sqrt(3/5)
+d = 0.77 d in a ball. Measured (point-to-point RMSE / d): right registrations 0.23-0.27 (ICL-NUIM
+frames, d = 4x the fine voxel; synthetic room) and 0.46-0.56 (demo rd clouds, scene_scale 8, fine
+voxel = d: the sampling alone gives ~0.41 d); unrelated dense clouds accepted by fitness 0.69-0.74,
+misaligned room ICP 0.69-0.72. Plane-on-plane wrong matches in rooms (the demo's, 0.54-0.56) are
+geometrically consistent: no residual test separates them, the colour check does.
+
 Colour check (when both clouds carry colours, rd and pcd): the fraction of ICP correspondences
 whose colours agree (mean absolute RGB difference <= color_tolerance) must reach
 min_color_agreement. It assumes the agents' cameras see similar colours; raise the tolerance for
@@ -28,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cokoslam.config.schema import RegistrationConfig
 from cokoslam.geometry.se3 import rotation_angle_deg
 
 log = logging.getLogger(__name__)
@@ -50,7 +61,7 @@ class RegistrationParams:
     icp_distance: float = 0.005
     icp_iterations: int = 500
     min_fitness: float = 0.35
-    max_inlier_rmse: float = 0.01
+    max_inlier_rmse_ratio: float = RegistrationConfig.model_fields["max_inlier_rmse_ratio"].default  # fraction of icp_distance
     max_icp_correction_m: float = 0.10
     max_icp_correction_deg: float = 10.0
     information_points: int = 200
@@ -68,7 +79,6 @@ class RegistrationParams:
             fpfh_radius=self.fpfh_radius * s,
             ransac_distance=self.ransac_distance * s,
             icp_distance=self.icp_distance * s,
-            max_inlier_rmse=self.max_inlier_rmse * s,
             max_icp_correction_m=self.max_icp_correction_m * s,
         )
 
@@ -201,8 +211,9 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     reasons = []
     if icp.fitness < p.min_fitness:
         reasons.append(f"fitness {icp.fitness:.3f} < {p.min_fitness}")
-    if icp.inlier_rmse > p.max_inlier_rmse:
-        reasons.append(f"inlier RMSE {icp.inlier_rmse:.4f} > {p.max_inlier_rmse}")
+    max_rmse = p.max_inlier_rmse_ratio * p.icp_distance
+    if n_corr > 0 and icp.inlier_rmse > max_rmse:
+        reasons.append(f"inlier RMSE {icp.inlier_rmse:.4f} > {max_rmse:.4f} ({p.max_inlier_rmse_ratio} x ICP distance)")
     # Without colours, a large ICP move from RANSAC is a sign of sliding into a wrong minimum. With
     # colours the final pose is verified directly, and RANSAC on coarse voxels is often this far off.
     if check_correction and not use_colors and (correction_m > p.max_icp_correction_m or correction_deg > p.max_icp_correction_deg):
