@@ -24,12 +24,40 @@ log = logging.getLogger(__name__)
 NodeId = tuple[int, int]  # (agent, submap)
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """[6, 6] adjoint of a rigid transform T [4, 4] in GTSAM's (rotation, translation) tangent order:
+    Exp(Ad_T xi) T = T Exp(xi), Ad_T = [[R, 0], [t^ R, R]] (equals gtsam.Pose3(T).AdjointMap())."""
+    R, t = T[:3, :3], T[:3, 3]
+    t_hat = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = Ad[3:, 3:] = R
+    Ad[3:, :3] = t_hat @ R
+    return Ad
+
+
+def information_left_to_right(info_left: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Carry a [6, 6] information matrix of a transform T [4, 4] from a left to a right perturbation.
+
+    In: info_left for xi_L = (rotation, translation) with T' = Exp(xi_L) T, the perturbation in T's
+    output frame. This is Open3D's `get_information_matrix_from_point_clouds(source, target, d, T)`
+    (legacy pipeline): the sum over correspondences of J^T J with J = [-[q]x, I] at the target point
+    q, rotation first (checked against finite differences in tests/server/test_pose_graph.py).
+    Out: the information for xi_R = (rotation, translation) with T' = T Exp(xi_R), the perturbation
+    in T's input frame: GTSAM's local coordinates of Pose3, which a BetweenFactorPose3(k1, k2, T)
+    whitens (error Log(T^-1 X1^-1 X2)). With xi_L = Ad_T xi_R, info_right = Ad_T^T info_left Ad_T.
+    A factor that measured inv(T) instead would need Ad_inv(T)^T info_right Ad_inv(T) (its right
+    perturbation is eta = -Ad_T xi_R; the sign drops out of the quadratic form).
+    """
+    Ad = adjoint(np.asarray(T, dtype=np.float64))
+    return Ad.T @ np.asarray(info_left, dtype=np.float64) @ Ad
+
+
 @dataclass(frozen=True)
 class LoopEdge:
     source: NodeId
     target: NodeId
     T_target_source: np.ndarray  # [4, 4]: p_target_anchor = T p_source_anchor
-    information: np.ndarray  # [6, 6] (rotation, translation)
+    information: np.ndarray  # [6, 6] for xi = (rotation, translation), T_target_source @ Exp(xi) (see information_left_to_right)
 
 
 @dataclass
@@ -122,6 +150,9 @@ class PoseGraph:
         used = []
         for e in self.loops:
             if e.source in connected and e.target in connected:
+                # Between(target, source) predicts inv(X_target) X_source = T_target_source: the
+                # measurement is the registration's transform itself and its right-perturbation
+                # information (LoopEdge.information) is in this factor's coordinates, no inversion.
                 info = 0.5 * (e.information + e.information.T) + 1e-6 * np.eye(6)
                 noise = self._robust(gtsam.noiseModel.Gaussian.Information(info))
                 graph.add(gtsam.BetweenFactorPose3(key[e.target], key[e.source], gtsam.Pose3(e.T_target_source), noise))

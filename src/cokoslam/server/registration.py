@@ -7,7 +7,7 @@ check passes (below) or, for clouds without colours, ICP stayed close to RANSAC 
 check: a good coarse match needs only a small fine correction). The information
 matrix comes from the ICP correspondences (Open3D), rescaled to an effective number of
 independent points so that thousands of correlated correspondences do not claim millimetre
-certainty.
+certainty, and carried into the pose graph's coordinates (`pose_graph.information_left_to_right`).
 
 Inlier RMSE check: every ICP inlier lies within icp_distance d, so an absolute RMSE bound at or
 above d can never fail. The bound is a fraction of d instead (max_inlier_rmse_ratio, 0.65).
@@ -40,6 +40,7 @@ import numpy as np
 
 from cokoslam.config.schema import RegistrationConfig
 from cokoslam.geometry.se3 import rotation_angle_deg
+from cokoslam.server.pose_graph import information_left_to_right
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +91,7 @@ class RegistrationResult:
     inlier_rmse: float
     ransac_fitness: float
     n_correspondences: int
-    information: np.ndarray  # [6, 6], tangent order (rotation, translation) as GTSAM Pose3
+    information: np.ndarray  # [6, 6] for xi = (rotation, translation) with T' = T_target_source @ Exp(xi) (GTSAM's local coordinates)
     accepted: bool
     reason: str
     seconds: float
@@ -195,8 +196,10 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     if n_corr > 0:
         raw = reg.get_information_matrix_from_point_clouds(src_fine, tgt_fine, p.icp_distance, T)
         # Open3D sums J^T J over correspondences with unit noise; rescale to `information_points`
-        # independent observations with noise sigma = icp_distance.
+        # independent observations with noise sigma = icp_distance. Open3D's matrix is for a
+        # perturbation on the left of T (target frame); the pose graph's factor wants the right.
         info = np.asarray(raw) * (min(n_corr, p.information_points) / n_corr) / (p.icp_distance**2)
+        info = information_left_to_right(info, T)
     color_agreement = None
     colored = 0
     if use_colors and n_corr > 0:
