@@ -165,12 +165,12 @@ def produced(tiny_scene, tmp_path_factory):
     return out, {a: len(ds.agents[a]) for a in out}
 
 
-def serve_in_thread(cfg, endpoint: str, out: Path, ack_link: LinkModel | None = None):
+def serve_in_thread(cfg, endpoint: str, out: Path, ack_link: LinkModel | None = None, expect: int = 2):
     result: dict = {}
 
     def target() -> None:
         try:
-            result["summary"] = run_server(cfg, endpoint, out, expect=2, run_id=RUN, progress=False, idle_timeout_s=120, ack_link=ack_link)
+            result["summary"] = run_server(cfg, endpoint, out, expect=expect, run_id=RUN, progress=False, idle_timeout_s=120, ack_link=ack_link)
         except BaseException as exc:  # noqa: BLE001
             result["error"] = exc
 
@@ -418,7 +418,7 @@ def _small_submap(submap_id: int):
 def test_ack_log_survives_a_cut_line_and_requeue_skips_acked(tmp_path):
     from cokoslam.agent.checkpoint import AckLog, Checkpoint
     from cokoslam.agent.node import requeue_unacked
-    from cokoslam.transport.zenoh_link import message_hash
+    from cokoslam.transport.keys import message_hash
 
     folder = tmp_path / "agent_0"
     (folder / "submaps").mkdir(parents=True)
@@ -445,3 +445,63 @@ def test_ack_log_survives_a_cut_line_and_requeue_skips_acked(tmp_path):
     assert outbox.sent == datas[1:]
     # An ack naming another version does not count: that submap is re-sent.
     assert requeue_unacked(Outbox(), folder, ckpt, {("submap", 0, "sha256:other")}) == list(range(n))
+
+
+# ----------------------------------------------------------------------------------------------
+# 2b. HMAC signing: an agent killed and resumed re-sends its stored copies, signed
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_signed_agent_killed_and_resumed_resends_signed_copies_the_server_accepts(tiny_scene, tmp_path, monkeypatch):
+    """With an HMAC secret, agent 0 is killed after its first submap while no server acknowledges
+    (a bare router that only listens), then resumed against the real, signing server: the stored
+    copy it re-sends is the exact bytes it sent before the kill (each submap encoded once), signed,
+    and the server stores it; nothing is rejected as unsigned."""
+    from cokoslam.transport.frame import parse_header
+    from cokoslam.transport.server_link import ServerLink
+    from cokoslam.transport.wire import SECRET_ENV
+
+    secret = "resume-test-secret-0123456789"
+    monkeypatch.setenv(SECRET_ENV, secret)  # the server thread and both agent processes
+    cfg = load_config("synthetic", FAST + [f"dataset.path={tiny_scene}", "dataset.frame_limit=16", "keyframing.new_submap_every=8",
+                                           "keyframing.every_n=4", "transport.done_timeout_s=30", "transport.poses_timeout_s=60"])
+    config = tmp_path / "config.yaml"
+    dump_config(cfg, config)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    run = tmp_path / "run"
+    log = tmp_path / "agent_0.log"
+    args = ["agent", "--connect", endpoint, "--config", str(config), "--agent", "0", "--out", str(run), "--run-id", RUN, "--quiet"]
+    t0 = time.monotonic()
+    heard: list[tuple[str, bytes]] = []
+    checkpoint = run / "agent_0" / "checkpoint.json"
+    with ServerLink(endpoint, RUN, on_message=lambda key, data: heard.append((key, data))):  # listens, never acks
+        agent = spawn(args, log)
+        try:
+            while not checkpoint.exists():
+                assert agent.poll() is None, log.read_text()[-3000:]
+                assert time.monotonic() - t0 < 120, "agent 0 never wrote a checkpoint"
+                time.sleep(0.05)
+            agent.send_signal(signal.SIGKILL)
+            agent.wait()
+        finally:
+            stop(agent)
+    local = (run / "agent_0" / "submaps" / "submap_0000.coko").read_bytes()
+    assert parse_header(local)[0].get("signature"), "the run folder copy is not signed"
+    sent = {data for key, data in heard if key.endswith("/submap/0")}
+    assert sent == {local}, "what went on the wire is not the stored copy (encoded twice?)"
+
+    thread, result = serve_in_thread(cfg, endpoint, run, expect=1)
+    resumed = spawn(args + ["--resume"], log)
+    try:
+        assert resumed.wait(timeout=240) == 0, log.read_text()[-3000:]
+    finally:
+        stop(resumed)
+    thread.join(timeout=120)
+    assert "summary" in result, result.get("error")
+    transport = result["summary"]["transport"]
+    assert transport["signed"] and transport["rejected"] == {}, transport["rejected"]
+    assert "re-sending the 1 unacknowledged: [0]" in log.read_text()
+    stored_once(run, {0: [p.read_bytes() for p in sorted((run / "agent_0" / "submaps").glob("submap_*.coko"))]})
+    assert (run / "store" / "agent_0" / "submap_0.coko").read_bytes() == local
+    assert transport["poses"]["confirmed"] == [0], transport["poses"]
+    record("signed_agent_kill_resume", {"seconds": round(time.monotonic() - t0, 1), "poses": transport["poses"]})
+

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cokoslam.transport import wire
+from cokoslam.transport import decoding, wire
 from cokoslam.transport.wire import WireError, decode
 
 
@@ -115,7 +115,7 @@ def test_counts_over_the_caps_are_refused_before_the_tensors_are_read(monkeypatc
     def no_load(payload):
         raise AssertionError("tensors loaded for a message over the caps")
 
-    monkeypatch.setattr(wire, "_load_tensors", no_load)
+    monkeypatch.setattr(decoding, "_load_tensors", no_load)
     with pytest.raises(WireError) as err:
         decode(CORPUS.plain["submap_rd"], wire.WireLimits(max_gaussians=10))
     assert err.value.reason == "too_large"

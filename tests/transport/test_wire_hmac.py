@@ -13,7 +13,7 @@ import pytest
 from cokoslam.config import load_config
 from cokoslam.config.loader import dump_config
 from cokoslam.errors import ConfigError
-from cokoslam.transport import wire
+from cokoslam.transport import decoding, frame, signing, wire
 from cokoslam.transport.messages import AckMessage, DoneMessage, HeartbeatMessage, PoseCorrectionMessage
 from cokoslam.transport.wire import SECRET_ENV, WireError, decode, encode, resolve_secret
 
@@ -108,17 +108,17 @@ def test_rejected_before_the_payload_is_parsed(monkeypatch):
     def must_not_run(*args):
         raise AssertionError("the payload was parsed before the signature was checked")
 
-    monkeypatch.setattr(wire, "_check_safetensors", must_not_run)
-    monkeypatch.setattr(wire, "_load_tensors", must_not_run)
-    monkeypatch.setattr(wire, "content_hash", must_not_run)
+    monkeypatch.setattr(decoding, "_check_safetensors", must_not_run)
+    monkeypatch.setattr(decoding, "_load_tensors", must_not_run)
+    monkeypatch.setattr(frame, "content_hash", must_not_run)
     assert reason(unsigned, SECRET) == "unsigned"
     assert reason(wrongly_signed, SECRET) == "bad_signature"
 
 
 def test_signatures_compared_in_constant_time(monkeypatch):
     calls = []
-    real = wire.hmac.compare_digest
-    monkeypatch.setattr(wire.hmac, "compare_digest", lambda a, b: calls.append(1) or real(a, b))
+    real = signing.hmac.compare_digest
+    monkeypatch.setattr(signing.hmac, "compare_digest", lambda a, b: calls.append(1) or real(a, b))
     decode(encode(DoneMessage("r", 1, 1, 1), secret=SECRET), secret=SECRET)
     assert calls == [1]
 

@@ -6,6 +6,7 @@ subject is allowed only agent/0 cannot deliver to agent/1's keys. Subjects by us
 
 import importlib.util
 import json
+import logging
 import shutil
 import subprocess
 import sys
@@ -15,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from cokoslam.errors import TransportError
-from cokoslam.transport.zenoh_link import AgentLink, ServerLink, _open_client, key_expr
+from cokoslam.transport.zenoh_link import AgentLink, ServerLink, open_client, key_expr
 
 
 def _load_link_tests():
@@ -111,7 +112,7 @@ def test_wrong_password_or_none_cannot_connect(usrpwd, tmp_path):
     with ServerLink(endpoint, RUN, zenoh_config=server_config):
         for config in (bad, None):
             with pytest.raises(TransportError, match="cannot reach the Coko server"):
-                _open_client(endpoint, 1.0, config)
+                open_client(endpoint, 1.0, config)
 
 
 def test_user_config_merged_under_ours(tmp_path):
@@ -121,10 +122,10 @@ def test_user_config_merged_under_ours(tmp_path):
     other = _link_tests.free_endpoint()
     config = write_json5(tmp_path / "router.json5", {"listen": {"endpoints": [other]}})
     with ServerLink(endpoint, RUN, zenoh_config=config):
-        raw = _open_client(other, 5.0)  # the file's endpoint is the one listening
+        raw = open_client(other, 5.0)  # the file's endpoint is the one listening
         raw.close()
         with pytest.raises(TransportError):
-            _open_client(endpoint, 0.5)
+            open_client(endpoint, 0.5)
     client_mode = write_json5(tmp_path / "client.json5", {"mode": "client"})
     with pytest.raises(TransportError, match="sets mode client, but this end of a Coko link must be a router"):
         ServerLink(endpoint, RUN, zenoh_config=client_mode)
@@ -183,9 +184,9 @@ def test_tls_mtls_and_certificate_common_name_acl(tmp_path):
             assert not impostor.wait_all_acked(1.5)
         assert not delivered(srv, 1, 0, 0.5)
         with pytest.raises(TransportError):  # mTLS: no client certificate, no connection
-            _open_client(endpoint, 1.0, client_config(None))
+            open_client(endpoint, 1.0, client_config(None))
         with pytest.raises(TransportError):  # no TLS settings at all: the server certificate is not trusted
-            _open_client(endpoint, 1.0)
+            open_client(endpoint, 1.0)
         assert srv.rejected == [] and [p[1:3] for p in srv.puts] == [(0, 0)]
     finally:
         srv.close()
@@ -197,3 +198,33 @@ def test_acl_rules_name_the_key_expressions_we_use():
     assert key_expr("r", 3, "submap", 12).startswith(puts[0][:-1]) and key_expr("r", 3, "done") in puts and key_expr("r", 3, "heartbeat") in puts
     received = next(r for r in rules if r["id"] == "agent3-receive")["key_exprs"]
     assert received == [key_expr("r", 3, "ack"), key_expr("r", 3, "poses")]
+
+
+def test_pose_corrections_denied_by_access_control_are_counted_and_logged_once(usrpwd, tmp_path, caplog):
+    """The router may not send agent 0 its poses (no egress rule): Zenoh drops those puts without a
+    word. Agent 0 keeps heartbeating but never confirms the version, so after a few resends the
+    server counts the key as denied (bytes["poses"]["denied"], server.json) and logs it once."""
+    _, clients = usrpwd
+    rules = acl(RUN, {0: {"usernames": ["agent0"]}, 1: {"usernames": ["agent1"]}})
+    for rule in rules["rules"]:
+        if rule["id"] == "agent0-receive":
+            rule["key_exprs"] = [f"coko/{RUN}/agent/0/ack"]
+    server_config = write_json5(tmp_path / "server-no-poses.json5", {
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(tmp_path / "users.txt")}}}, "access_control": rules})
+    endpoint = _link_tests.free_endpoint()
+    srv = Server(endpoint, tmp_path / "store", zenoh_config=server_config, resend_s=0.1)
+    try:
+        with AgentLink(endpoint, RUN, 0, ack_timeout_s=0.3, heartbeat_s=0.05, connect_timeout_s=5.0, zenoh_config=clients[0]) as own, \
+                AgentLink(endpoint, RUN, 1, ack_timeout_s=0.3, heartbeat_s=0.05, connect_timeout_s=5.0, zenoh_config=clients[1]) as other:
+            with caplog.at_level(logging.WARNING, logger="cokoslam.transport"):
+                srv.link.send_poses(_link_tests.poses(0))
+                srv.link.send_poses(_link_tests.poses(1))
+                assert _link_tests._wait_for(lambda: srv.link.bytes["poses"]["denied"] == 1, timeout_s=15.0), srv.link.bytes["poses"]
+                time.sleep(1.0)  # more resends: still counted and logged once
+            assert other.poses_version == 1 and own.poses_version == 0
+            assert srv.link.poses_pending() == {0: 1}
+            assert srv.link.bytes_report()["denied_keys"] == [f"coko/{RUN}/agent/0/poses"]
+    finally:
+        srv.close()
+    assert srv.link.bytes["poses"]["denied"] == 1 and srv.link.bytes["poses"]["resent"] > 4
+    assert len([r for r in caplog.records if "do not get through" in r.getMessage()]) == 1

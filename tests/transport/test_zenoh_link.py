@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from cokoslam.errors import TransportError
+from cokoslam.server.node import MessageHandler, ServerState
 from cokoslam.server.store import SubmapStore
 from cokoslam.transport.link_model import LinkModel
 from cokoslam.transport.messages import AckMessage, DoneMessage, HeartbeatMessage, PoseCorrectionMessage
@@ -20,7 +21,7 @@ from cokoslam.transport.wire import WireError, decode, encode, split_sizes
 from cokoslam.transport.zenoh_link import (
     AgentLink,
     ServerLink,
-    _open_client,
+    open_client,
     check_key,
     decode_checked,
     key_expr,
@@ -55,39 +56,48 @@ def free_endpoint() -> str:
 
 
 class Server:
-    """A minimal server main loop on its own thread: ServerLink -> SubmapStore -> ack what is stored.
+    """The real server node's message handler (`cokoslam.server.node.MessageHandler`) on a thread,
+    over a ServerLink and a SubmapStore, without the pipeline (new submaps are only recorded).
 
     `skip_first_ack` leaves the first arrival of every message unacked, forcing the agent to resend
     (so the store sees duplicates). `secret` signs acks and requires signed messages;
     `zenoh_config` is a Zenoh config file for the router (TLS, ACL).
     """
 
-    def __init__(self, endpoint, folder, run_id=RUN, skip_first_ack=False, secret=None, zenoh_config=None):
-        self.link = ServerLink(endpoint, run_id, secret=secret, zenoh_config=zenoh_config)
+    def __init__(self, endpoint, folder, run_id=RUN, skip_first_ack=False, secret=None, zenoh_config=None, ack_link=None, resend_s=0.3):
+        self.link = ServerLink(endpoint, run_id, secret=secret, zenoh_config=zenoh_config, ack_link=ack_link, resend_s=resend_s)
         self.store = SubmapStore(folder, secret=secret)
-        self.secret = secret
-        self.skip_first_ack = skip_first_ack
+        self.state = ServerState()
+        self.ingested: list = []
         self.puts: list[tuple[str, int, int, bool]] = []  # (kind, agent, submap id or -1, is_new)
         self.heartbeats: list[HeartbeatMessage] = []
-        self.rejected: list[str] = []
+        skip = skip_first_ack
+
+        class Handler(MessageHandler):
+            def acknowledge(self, msg, is_new):
+                if not (skip and is_new):
+                    super().acknowledge(msg, is_new)
+
+        self.handler = Handler(self.store, self.link, self.state, self.ingested.append)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
         self._thread.start()
 
+    @property
+    def rejected(self) -> list[str]:
+        return sorted(r for r, n in self.state.rejected.items() for _ in range(n))
+
     def _loop(self):
         while not self._stop.is_set():
             for key, data in self.link.messages(0.02):
-                try:
-                    if parse_key(key).kind == "heartbeat":
-                        self.heartbeats.append(decode_checked(key, data, secret=self.secret))
-                        continue
-                    msg, is_new = self.store.put(data, key=key)
-                except WireError as exc:
-                    self.rejected.append(exc.reason)
+                done = self.handler.handle(key, data)
+                if done is None:
                     continue
-                self.puts.append((msg.kind, msg.agent_id, getattr(msg, "submap_id", -1), is_new))
-                if not (self.skip_first_ack and is_new):
-                    self.link.send_ack(self.store.ack_for(msg))
+                if isinstance(done.msg, HeartbeatMessage):
+                    self.heartbeats.append(done.msg)
+                else:
+                    self.puts.append((done.msg.kind, done.msg.agent_id, getattr(done.msg, "submap_id", -1), done.is_new))
+            self.link.resend_poses()
 
     def close(self):
         self._stop.set()
@@ -177,7 +187,7 @@ def test_submap_and_done_acked_and_bytes_counted(server, endpoint):
         report = link.bytes_report()
     data = encode(msg)
     framing, payload = split_sizes(data)
-    assert sent["submap"] == {"messages": 1, "payload": payload, "framing": framing, "resent": 0, "bytes": len(data)}
+    assert sent["submap"] == {"messages": 1, "payload": payload, "framing": framing, "resent": 0, "denied": 0, "bytes": len(data)}
     assert sent["done"]["bytes"] == len(encode(done)) and sent["done"]["messages"] == 1
     assert sent["heartbeat"]["messages"] >= 1
     assert sent["total"] == sum(sent[k]["bytes"] for k in ("submap", "done", "heartbeat"))
@@ -250,11 +260,11 @@ def test_server_restart_resumes_and_acks_resends(endpoint, tmp_path):
 
 def test_wrong_agent_pose_correction_ignored(server, endpoint, caplog):
     with agent(endpoint, 1) as link:
-        raw = _open_client(endpoint, 5.0)
+        raw = open_client(endpoint, 5.0)
         try:
             raw.put(key_expr(RUN, 1, "poses"), encode(poses(2)))  # agent 2's poses on agent 1's key
             raw.put(key_expr(RUN, 1, "poses"), b"garbage")
-            with caplog.at_level(logging.WARNING, logger="cokoslam.transport.zenoh_link"):
+            with caplog.at_level(logging.WARNING, logger="cokoslam.transport"):
                 assert link.wait_poses(0.5) is None
                 raw.put(key_expr(RUN, 1, "poses"), encode(poses(1)))
                 assert link.wait_poses(5.0).agent_id == 1
@@ -272,7 +282,7 @@ def test_server_survives_bad_keys_bad_bytes_and_callback_errors(endpoint):
             raise RuntimeError("boom")
 
     with ServerLink(endpoint, run_id=None, on_message=callback) as srv:
-        raw = _open_client(endpoint, 5.0)
+        raw = open_client(endpoint, 5.0)
         try:
             raw.put("coko/r/agent/1/submap/notanumber", b"x")
             raw.put("coko/r/agent/1/submap/0", b"garbage")
@@ -288,7 +298,7 @@ def test_server_survives_bad_keys_bad_bytes_and_callback_errors(endpoint):
 
 def test_server_queue_skips_identical_pending_copies(endpoint):
     with ServerLink(endpoint, RUN) as srv:
-        raw = _open_client(endpoint, 5.0)
+        raw = open_client(endpoint, 5.0)
         try:
             data = encode(submap())
             key = key_expr(RUN, 1, "submap", 4)
@@ -393,7 +403,7 @@ def test_signing_server_rejects_unsigned_and_wrongly_signed_agents(endpoint, tmp
 def test_signing_agent_ignores_unsigned_acks_and_poses(server, endpoint, caplog):
     """`server` has no secret: it accepts the signed submap (ignoring the signature) but its acks
     are unsigned, so an agent that has a secret does not take them. Configure both or neither."""
-    with caplog.at_level(logging.WARNING, logger="cokoslam.transport.zenoh_link"):
+    with caplog.at_level(logging.WARNING, logger="cokoslam.transport"):
         with agent(endpoint, 1, secret=SECRET) as link:
             link.send_submap(submap(agent_id=1, submap_id=0))
             assert _wait_for(lambda: server.puts)  # stored: a server without a secret ignores signatures
@@ -401,3 +411,39 @@ def test_signing_agent_ignores_unsigned_acks_and_poses(server, endpoint, caplog)
             server.link.send_poses(poses(1))
             assert link.wait_poses(0.5) is None
     assert "ignoring a bad ack: unsigned" in caplog.text and "ignoring a bad pose correction: unsigned" in caplog.text
+
+
+# ----------------------------------------------------------------------------------------------
+# pose corrections: at least once, applied once per version
+# ----------------------------------------------------------------------------------------------
+def test_pose_corrections_reach_every_agent_under_30_percent_loss_and_apply_once(endpoint, tmp_path):
+    """30 % loss both ways (the server's corrections, the agents' heartbeats that confirm them):
+    every agent ends with the latest version, each version is applied at most once, an older
+    version sent after a newer one is ignored, and the server stops resending once confirmed."""
+    ack_faults = LinkModel(loss=0.3, seed=5)
+    srv = Server(endpoint, tmp_path / "store", ack_link=ack_faults, resend_s=0.2)
+    agents = [agent(endpoint, a, link=LinkModel(loss=0.3, seed=40 + a)) for a in (1, 2, 3)]
+    try:
+        for a in (1, 2, 3):
+            srv.link.send_poses(dataclasses.replace(poses(a), version=1))
+        time.sleep(0.3)
+        for a in (1, 2, 3):
+            srv.link.send_poses(dataclasses.replace(poses(a, s=3), version=2))
+            srv.link.send_poses(dataclasses.replace(poses(a), version=1))  # older, after the newer: ignored
+        assert _wait_for(lambda: not srv.link.poses_pending(), timeout_s=30.0), srv.link.poses_pending()
+        for link in agents:
+            got = []
+            while (msg := link.wait_poses(0.2)) is not None:
+                got.append(msg.version)
+            report = link.poses_report()
+            assert link.poses_version == 2 and report["version"] == 2, report
+            assert got == [2], got  # the newest, once; a repeat or an older version never comes out again
+            assert report["applied"] <= 2 and report["applied"] + report["ignored"] == report["received"], report
+    finally:
+        for link in agents:
+            link.close()
+        srv.close()
+    sent = srv.link.bytes["poses"]
+    assert ack_faults.as_dict()["dropped"] > 0 and sent["resent"] > 0, (ack_faults.as_dict(), sent)
+    assert sent["denied"] == 0
+

@@ -55,18 +55,21 @@ class AgentRunResult:
 
 
 class SubmapWriter:
-    """Encodes each finished submap with the real wire encoder and stores it; counts the bytes."""
+    """Encodes each finished submap with the real wire encoder (signed with `secret` when given) and
+    stores it; counts the bytes. The stored bytes are the ones the agent sends and re-sends."""
 
-    def __init__(self, folder: Path, precision: str) -> None:
+    def __init__(self, folder: Path, precision: str, secret: bytes | None = None) -> None:
         self.folder = folder
         self.precision = precision
+        self.secret = secret
         self.bytes = {"payload": 0, "framing": 0}
         self.gaussians = 0
         self.messages: list[SubmapMessage] = []
         folder.mkdir(parents=True, exist_ok=True)
 
-    def __call__(self, msg: SubmapMessage) -> None:
-        data = encode(msg, self.precision)
+    def __call__(self, msg: SubmapMessage) -> bytes:
+        """Encode and store `msg`; returns its bytes."""
+        data = encode(msg, self.precision, self.secret)
         framing, payload = split_sizes(data)
         self.bytes["framing"] += framing
         self.bytes["payload"] += payload
@@ -74,6 +77,7 @@ class SubmapWriter:
         self.messages.append(msg)
         write_atomic(self.folder / f"submap_{msg.submap_id:04d}.coko", data)
         log.info("agent %d: submap %d, %d Gaussians, %d keyframes, %.2f MB", msg.agent_id, msg.submap_id, msg.n_gaussians, len(msg.keyframe_ids), len(data) / 1e6)
+        return data
 
 
 def write_status(path: Path, status: dict) -> None:
@@ -103,16 +107,18 @@ def run_agent(
     run_id: str,
     progress: bool = True,
     descriptor=None,
-    send: Callable[[SubmapMessage], None] | None = None,
+    send: Callable[[bytes], None] | None = None,
     status_path: Path | None = None,
     checkpoint: bool = False,
     resume_from: Checkpoint | None = None,
     progress_stream: TextIO | None = None,
+    secret: bytes | None = None,
 ) -> tuple[AgentRunResult, Agent, SubmapWriter]:
     """Run one agent over its whole sequence and write its folder under `out_dir`.
 
-    Every finished submap is stored in agent_<id>/submaps (the agent's own copy) and, when `send`
-    is given, handed to it (the network link). `status_path` gets a progress JSON every frame.
+    Every finished submap is encoded once (signed with `secret` when given), stored in
+    agent_<id>/submaps (the agent's own copy) and, when `send` is given, those same bytes are
+    handed to it (the network link). `status_path` gets a progress JSON every frame.
     `checkpoint=True` writes agent_<id>/checkpoint.json after every finished submap (after its copy
     is stored and it is handed to `send`); `resume_from` continues from such a checkpoint (the
     frames from its first frame on are processed again, see `cokoslam.agent.checkpoint`).
@@ -120,12 +126,12 @@ def run_agent(
     every `cokoslam.progress.LINE_INTERVAL_S` seconds (`agent_line`) and a final one.
     """
     folder = out_dir / f"agent_{agent_id}"
-    writer = SubmapWriter(folder / "submaps", cfg.transport.precision)
+    writer = SubmapWriter(folder / "submaps", cfg.transport.precision, secret)
 
     def emit(msg: SubmapMessage) -> None:
-        writer(msg)
+        data = writer(msg)
         if send is not None:
-            send(msg)
+            send(data)
 
     agent = build_agent(cfg, agent_id, run_id, seq.intrinsics, emit, descriptor=descriptor)
     if checkpoint:

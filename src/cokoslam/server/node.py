@@ -24,21 +24,27 @@ final one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from cokoslam.fileio import write_atomic
 from cokoslam.config.schema import CokoConfig
 from cokoslam.progress import LineReporter, format_duration, is_terminal
-from cokoslam.transport.messages import AckMessage, DoneMessage, HeartbeatMessage, SubmapMessage
+from cokoslam.transport.limits import WireError
+from cokoslam.transport.messages import DoneMessage, HeartbeatMessage, Message, SubmapMessage
 
 log = logging.getLogger(__name__)
+
+POSES_VERSION = 1  # the end-of-run pose correction; a correction sent during the run would take the next version
 
 
 @dataclass
@@ -67,6 +73,86 @@ class ServerState:
                 "done": sorted(self.done), "rejected": self.rejected, "duplicates": self.duplicates,
                 "loops_proposed": self.loops_proposed, "loops_accepted": self.loops_accepted,
                 "registered": self.registered, "merged_agents": list(self.merged_agents)}
+
+
+class Handled(NamedTuple):
+    """What `MessageHandler.handle` did with one message: the decoded message and whether it was new."""
+
+    msg: Message
+    is_new: bool
+
+
+class MessageHandler:
+    """The server's network side for one received (key, bytes): decode and validate and store
+    (`SubmapStore.put`), acknowledge, hand new submaps to `ingest`, record done messages and
+    heartbeats in `state`. A heartbeat also tells `link` the agent is alive and which pose
+    correction version it applied (`ServerLink.confirm_poses`). A bad message is counted in
+    `state.rejected` by reason and logged; `handle` then returns None. The transport tests drive
+    this same handler."""
+
+    def __init__(self, store, link, state: ServerState, ingest: Callable[[SubmapMessage], None]) -> None:
+        self.store = store
+        self.link = link
+        self.state = state
+        self.ingest = ingest
+
+    def acknowledge(self, msg: SubmapMessage | DoneMessage, is_new: bool) -> None:
+        """Ack a stored submap or done message; the ack names the version the store holds."""
+        self.link.send_ack(self.store.ack_for(msg))
+
+    def handle(self, key: str, data: bytes) -> Handled | None:
+        state = self.state
+        try:
+            msg, is_new = self.store.put(data, key=key)
+        except WireError as exc:
+            state.rejected[exc.reason] = state.rejected.get(exc.reason, 0) + 1
+            log.warning("rejected a message on %s: %s", key, exc)
+            return None
+        if isinstance(msg, SubmapMessage):
+            self.acknowledge(msg, is_new)
+            if is_new:
+                self.ingest(msg)
+            else:
+                state.duplicates += 1
+        elif isinstance(msg, DoneMessage):
+            self.acknowledge(msg, is_new)
+            if msg.agent_id not in state.done:
+                log.info("agent %d done: %d submaps, %d frames", msg.agent_id, msg.n_submaps, msg.frames)
+            state.done[msg.agent_id] = msg
+        elif isinstance(msg, HeartbeatMessage):
+            state.last_seen[msg.agent_id] = time.time()
+            self.link.heard_from(msg.agent_id)
+            if msg.poses_version > 0:
+                self.link.confirm_poses(msg.agent_id, msg.poses_version)
+        else:
+            state.rejected["unexpected_kind"] = state.rejected.get("unexpected_kind", 0) + 1
+            log.warning("ignored a %s message from %s (agents do not send those)", msg.kind, key)
+            return None
+        return Handled(msg, is_new)
+
+
+def deliver_pose_corrections(link, handler: MessageHandler, corrections: list, timeout_s: float, silent_s: float) -> dict:
+    """Send every correction and keep resending (bounded backoff, `ServerLink.resend_poses`) while
+    handling what arrives, until each agent's heartbeat confirms its version, or the agent has
+    been silent for `silent_s` (it left), or `timeout_s` passes. Returns {"version", "confirmed",
+    "unconfirmed", "resent"} for server.json."""
+    t0 = time.monotonic()
+    for msg in corrections:
+        link.send_poses(msg)
+    resent = 0
+    while (pending := link.poses_pending()) and time.monotonic() - t0 < timeout_s:
+        now = time.monotonic()
+        if all(now - max(t0, link.last_heard(a) or t0) > silent_s for a in pending):
+            break  # every agent still unconfirmed has gone quiet
+        for key, data in link.messages(0.05):
+            handler.handle(key, data)
+        resent += link.resend_poses()
+    pending = link.poses_pending()
+    for agent_id, version in pending.items():
+        log.warning("agent %d never confirmed pose correction version %d", agent_id, version)
+    return {"version": max((m.version for m in corrections), default=0),
+            "confirmed": sorted(m.agent_id for m in corrections if m.agent_id not in pending),
+            "unconfirmed": sorted(pending), "resent": resent}
 
 
 def server_line(st: dict) -> str:
@@ -103,8 +189,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
     `ack_link`: a LinkModel injecting faults into the acks (tests)."""
     from cokoslam.server.pipeline import ServerPipeline
     from cokoslam.server.store import SubmapStore
-    from cokoslam.transport.wire import WireError, resolve_secret
-    from cokoslam.transport.zenoh_link import ServerLink
+    from cokoslam.transport.server_link import ServerLink
+    from cokoslam.transport.signing import resolve_secret
 
     from cokoslam.config.loader import dump_config
 
@@ -163,7 +249,9 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         state.done.update(done)
         resumed_submaps = len(submaps)
 
-    with ServerLink(listen, run_id=run_id, secret=secret, zenoh_config=zenoh_config, ack_link=ack_link) as link:
+    with ServerLink(listen, run_id=run_id, secret=secret, zenoh_config=zenoh_config, ack_link=ack_link,
+                    resend_s=cfg.transport.ack_timeout_s) as link:
+        handler = MessageHandler(store, link, state, ingest)
         log.info("server listening on %s (run %s), writing to %s", listen, run_id or "any", out_dir)
         last_activity = time.monotonic()
         while not (state.complete(expect) and work.unfinished_tasks == 0):
@@ -178,28 +266,7 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
                     raise TimeoutError(f"server: no message for {idle_timeout_s:.0f} s and not every agent is done ({state.as_dict()})")
                 continue
             last_activity = time.monotonic()
-            key, data = item
-            try:
-                msg, is_new = store.put(data, key=key)
-            except WireError as exc:
-                state.rejected[exc.reason] = state.rejected.get(exc.reason, 0) + 1
-                log.warning("rejected a message on %s: %s", key, exc)
-                continue
-            if isinstance(msg, SubmapMessage):
-                link.send_ack(AckMessage(msg.run_id, msg.agent_id, msg.submap_id, store.content_hash(data)))
-                if is_new:
-                    ingest(msg)
-                else:
-                    state.duplicates += 1
-            elif isinstance(msg, DoneMessage):
-                link.send_ack(AckMessage(msg.run_id, msg.agent_id, -1, store.content_hash(data)))
-                state.done[msg.agent_id] = msg
-                log.info("agent %d done: %d submaps, %d frames", msg.agent_id, msg.n_submaps, msg.frames)
-            elif isinstance(msg, HeartbeatMessage):
-                state.last_seen[msg.agent_id] = time.time()
-            else:
-                state.rejected["unexpected_kind"] = state.rejected.get("unexpected_kind", 0) + 1
-                log.warning("ignored a %s message from %s (agents do not send those)", msg.kind, key)
+            handler.handle(*item)
 
         work.put(None)
         thread.join()
@@ -210,9 +277,11 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         if lines is not None:
             lines.report("server", server_line(state.as_dict()), final=True)
         summary = pipeline.finish()
-        for agent_id in sorted(state.done):
-            link.send_poses(pipeline.pose_corrections(agent_id))
-        summary["transport"] = {"rejected": state.rejected, "duplicates": state.duplicates, "sent": link.bytes_report(),
+        corrections = [dataclasses.replace(pipeline.pose_corrections(a), version=POSES_VERSION) for a in sorted(state.done)]
+        state.stage = "sending pose corrections"
+        poses = deliver_pose_corrections(link, handler, corrections, timeout_s=cfg.transport.done_timeout_s,
+                                         silent_s=max(3 * cfg.transport.heartbeat_s, 2 * cfg.transport.ack_timeout_s))
+        summary["transport"] = {"poses": poses, "rejected": state.rejected, "duplicates": state.duplicates, "sent": link.bytes_report(),
                                 "ack_faults": None if ack_link is None else ack_link.as_dict(),
                                 "link": dict(link.stats), "signed": secret is not None, "resume_corrupt": resume_corrupt,
                                 "resumed_submaps": resumed_submaps, "stored_submaps": len(store),
@@ -222,5 +291,5 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
         if lines is not None:
             lines.report("server", final_server_line(summary, time.monotonic() - t0), final=True)
-        time.sleep(1.0)  # let Zenoh flush the pose corrections before the session closes
+        time.sleep(0.2)  # let Zenoh flush the last acks before the session closes
     return summary

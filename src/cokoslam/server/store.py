@@ -34,7 +34,7 @@ from pathlib import Path
 from cokoslam.fileio import _fsync_dir, write_atomic
 from cokoslam.transport.messages import AckMessage, DoneMessage, Message, SubmapMessage
 from cokoslam.transport.wire import SIGNATURE_FIELD, WireError, WireLimits, decode, encode, parse_header
-from cokoslam.transport.zenoh_link import DONE_SUBMAP_ID, check_key
+from cokoslam.transport.keys import DONE_SUBMAP_ID, check_key
 
 log = logging.getLogger(__name__)
 

@@ -77,22 +77,31 @@ class AckMessage:
 
 @dataclass
 class PoseCorrectionMessage:
-    """Corrected anchor poses of an agent's submaps in the merged (first agent's) frame."""
+    """Corrected anchor poses of an agent's submaps in the merged (first agent's) frame.
+
+    `version` (>= 1) grows with every correction the server issues; the server resends a version
+    until the agent's heartbeats report it (`HeartbeatMessage.poses_version`), and an agent applies
+    only versions newer than the last one it applied."""
 
     run_id: str
     agent_id: int
     submap_ids: np.ndarray  # [S] int64
     poses: np.ndarray  # [S,4,4] float64
     merged: bool
+    version: int = 1
     kind: Kind = field(default="poses", init=False)
 
 
 @dataclass
 class HeartbeatMessage:
+    """The agent is alive; `poses_version` is the newest pose correction it applied (0: none yet),
+    which acknowledges that correction to the server."""
+
     run_id: str
     agent_id: int
     sequence: int
     status: str = "mapping"
+    poses_version: int = 0
     kind: Kind = field(default="heartbeat", init=False)
 
 
