@@ -186,7 +186,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
                run_id: str | None = None, progress: bool = True, idle_timeout_s: float | None = None,
                zenoh_config: Path | None = None, ack_link=None) -> dict:
     """Serve until every agent is done; returns the server summary (also in out_dir/server.json).
-    `ack_link`: a LinkModel injecting faults into the acks (tests)."""
+    `ack_link`: a LinkModel injecting faults into acks and pose corrections (tests).
+    Over 80 lines: the node's whole lifetime (resume, receive loop, finish, delivery) reads in order here."""
     from cokoslam.server.pipeline import ServerPipeline
     from cokoslam.server.store import SubmapStore
     from cokoslam.transport.server_link import ServerLink
