@@ -25,10 +25,12 @@ def test_grid_is_the_papers_twelve_cells_and_their_configs_resolve():
         grid(("rd", "mesh"))
 
 
-def _metrics(bytes_sent: dict, keyframes: dict, merged: list, psnr: float, rpe: dict | None = None, magic: dict | None = None) -> dict:
+def _metrics(bytes_sent: dict, keyframes: dict, merged: list, psnr: float, rpe: dict | None = None, magic: dict | None = None,
+             held_out: float | None = None) -> dict:
     m = {"agents": {a: {"bytes_sent": b, "keyframes": keyframes[a], "gaussians_sent": b // 56,
                         "bytes_by_kind": {"submap": b - 100_000, "heartbeat": 100_000}} for a, b in bytes_sent.items()},
-         "merge": {"merged_agents": merged, "relative_pose_error": rpe or {}}, "render": {"train": {"psnr": psnr}}}
+         "merge": {"merged_agents": merged, "relative_pose_error": rpe or {}}, "render": {"train": {"psnr": psnr},
+                                                                             "held_out": None if held_out is None else {"psnr": held_out}}}
     if magic is not None:  # evaluation.magic_bytes' entry, the parts the table reads
         m["bytes"] = {"magic_equivalent": {"total": sum(magic.values()), "agents": {a: {"bytes": b} for a, b in magic.items()}}}
     return m
@@ -41,7 +43,7 @@ def test_tables_are_remade_from_saved_cells_without_running(tmp_path):
         Cell("cd", True, True): _metrics({"0": 200_000, "1": 200_000}, {"0": 20, "1": 15}, [0, 1], 23.0,
                                          {"1": {"trans_cm": 610.0, "rot_deg": 179.0}}),
         Cell("rd", True, True): _metrics({"0": 300_000, "1": 200_000}, {"0": 20, "1": 15}, [0], 31.5,
-                                         magic={"0": 6_000_000, "1": 4_000_000}),
+                                         magic={"0": 6_000_000, "1": 4_000_000}, held_out=29.25),
     }
     for cell, m in saved.items():
         (tmp_path / cell.name).mkdir()
@@ -52,10 +54,11 @@ def test_tables_are_remade_from_saved_cells_without_running(tmp_path):
     pcd, rd, cd = records
     assert rd["bytes_per_agent"] == {"0": 300_000, "1": 200_000} and rd["keyframes_per_agent"] == {"0": 20, "1": 15}
     assert rd["merged"] is False and pcd["merged"] is True and rd["psnr"] == 31.5
+    assert rd["psnr_held_out"] == 29.25 and pcd["psnr_held_out"] is None
     assert json.loads((tmp_path / "ablation.json").read_text()) == records
     table = (tmp_path / "ablation.md").read_text()
     # MAGiC's code: the cell's own content as MAGiC-SLAM sends it, then MB total over pcd -K -C's (50 MB).
-    assert "| rd | on | on | 0.30 | 0.20 | 0.50 | 5.0% | 0.30 | 3.1% | 10.00 | 1.0% | 20 | 15 | 31.50 | no |" in table
+    assert "| rd | on | on | 0.30 | 0.20 | 0.50 | 5.0% | 0.30 | 3.1% | 10.00 | 1.0% | 20 | 15 | 31.50 | 29.25 | no |" in table
     assert "| pcd | off (every 5th) | off | 4.00 | 6.00 | 10.00 | 100.0% | 9.80 | 100.0% | 50.00 | 20.0% |" in table
     assert "| cd | on | on | 0.20 | 0.20 | 0.40 | 4.0% | 0.20 | 2.0% | - | 0.8% |" in table  # no entry, no run folder
     assert pcd["magic_bytes_per_agent"] == {"0": 20_000_000, "1": 30_000_000} and cd["magic_bytes_per_agent"] is None

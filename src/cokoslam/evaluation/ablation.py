@@ -62,6 +62,8 @@ def cell_record(cell: Cell, metrics: dict, magic: dict | None = None) -> dict:
         # The same submaps counted as MAGiC-SLAM's release code sends them (torch.save of its submap dict).
         "magic_bytes_per_agent": None if magic is None else {a: int(v["bytes"]) for a, v in magic["agents"].items()},
         "psnr": metrics["render"]["train"]["psnr"],
+        # The merged map at the dataset's held-out test views (ground-truth poses), where it has them.
+        "psnr_held_out": (metrics["render"].get("held_out") or {}).get("psnr"),
         "merged": sorted(int(a) for a in agents) == sorted(metrics["merge"]["merged_agents"]),
         # The worst agent's relative-pose error in the merged frame: "merged" alone cannot tell a right merge from a wrong one.
         "rpe_max": _worst_rpe(metrics["merge"].get("relative_pose_error") or {}),
@@ -118,7 +120,7 @@ def format_ablation(records: list[dict]) -> str:
     base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
     head = ["mode", "keyframing", "compaction", *[f"MB agent {a}" for a in agents], "MB total", "vs pcd -K -C",
             "MB submaps", "submaps vs pcd -K -C", "MB as MAGiC's code", "vs MAGiC's code -K -C",
-            *[f"KF agent {a}" for a in agents], "PSNR [dB]", "merged"]
+            *[f"KF agent {a}" for a in agents], "PSNR [dB]", "PSNR held out [dB]", "merged"]
     lines = ["# Ablation: bytes per agent by transmission mode, keyframing and compaction", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in records:
@@ -126,12 +128,13 @@ def format_ablation(records: list[dict]) -> str:
         sub = "submap_bytes_per_agent"
         sub_ratio = f"{_total_mb(r, sub) / _total_mb(base, sub):.1%}" if base is not None and _total_mb(base, sub) > 0 else "-"
         psnr = "-" if r["psnr"] is None else f"{r['psnr']:.2f}"
+        held_out = "-" if r.get("psnr_held_out") is None else f"{r['psnr_held_out']:.2f}"
         magic, magic_base = _magic_mb(r), _magic_mb(base)
         magic_ratio = f"{_total_mb(r) / magic_base:.1%}" if magic_base else "-"
         row = [r["mode"], "on" if r["keyframing"] else "off (every 5th)", "on" if r["compaction"] else "off",
                *[f"{r['bytes_per_agent'].get(a, 0) / 1e6:.2f}" for a in agents], f"{_total_mb(r):.2f}", ratio,
                f"{_total_mb(r, sub):.2f}", sub_ratio, "-" if magic is None else f"{magic:.2f}", magic_ratio,
-               *[str(r["keyframes_per_agent"].get(a, "-")) for a in agents], psnr, _merged_cell(r)]
+               *[str(r["keyframes_per_agent"].get(a, "-")) for a in agents], psnr, held_out, _merged_cell(r)]
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "MB = payload + framing of every message an agent sent (submaps, done, heartbeats); MB submaps = the submap "
               "messages alone (heartbeats, 1 Hz, grow with wall time, not with the map). MB as MAGiC's code: the cell's submaps (same Gaussians, "
@@ -139,5 +142,5 @@ def format_ablation(records: list[dict]) -> str:
               "dict, with training state, Adam moments where it keeps them, every frame's pose and the anchor frame's float64 "
               "point cloud (`evaluation.magic_bytes`); vs MAGiC's code -K -C: MB (all messages) over that figure of the pcd "
               "every-5th no-compaction cell. PSNR: the merged map at the keyframes "
-              "(training views). merged: every agent in one map; in brackets the worst relative-pose error against ground truth (\"wrongly\" beyond 5 cm or 2 degrees). Each cell's run folder holds its full report.md."]
+              "(training views); PSNR held out: at the dataset's held-out test views, ground-truth poses (\"-\": none). merged: every agent in one map; in brackets the worst relative-pose error against ground truth (\"wrongly\" beyond 5 cm or 2 degrees). Each cell's run folder holds its full report.md."]
     return "\n".join(lines) + "\n"
