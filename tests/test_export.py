@@ -144,12 +144,12 @@ def random_poses(n: int, seed: int) -> list[np.ndarray]:
 
 
 def test_evo_reads_our_tum_trajectories(tmp_path):
-    """trajectories/agent_<i>.tum as the server writes them (agent.run.write_tum) is what evo reads,
+    """trajectories/agent_<i>.tum as the server writes them (geometry.trajectory_io.write_tum) is what evo reads,
     and evo's aligned APE agrees with our ATE."""
     from evo.core import metrics, sync
     from evo.tools.file_interface import read_tum_trajectory_file
 
-    from cokoslam.agent.run import write_tum
+    from cokoslam.geometry.trajectory_io import write_tum
     from cokoslam.evaluation.trajectory import ate
 
     est, gt = random_poses(20, seed=3), random_poses(20, seed=4)

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cokoslam.agent.run import write_tum
+from cokoslam.geometry.trajectory_io import write_tum
 from cokoslam.errors import BackendUnavailable
 from cokoslam.gaussians.ply import write_ply
 from cokoslam.viewer import AGENT_COLOURS, ViewerError, load_run_scene, start_viewer

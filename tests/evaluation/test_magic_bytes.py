@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cokoslam.agent.run import write_tum
+from cokoslam.geometry.trajectory_io import write_tum
 from cokoslam.config.loader import dump_config, load_config
 from cokoslam.datasets import load_dataset
 from cokoslam.evaluation.magic_bytes import (

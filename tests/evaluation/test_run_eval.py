@@ -17,7 +17,7 @@ import torch
 from plyfile import PlyData, PlyElement
 from scipy.spatial.transform import Rotation
 
-from cokoslam.agent.run import write_tum
+from cokoslam.geometry.trajectory_io import write_tum
 from cokoslam.config.loader import dump_config, load_config
 from cokoslam.datasets import MultiAgentDataset, load_dataset
 from cokoslam.errors import CokoError

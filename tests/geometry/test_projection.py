@@ -99,3 +99,18 @@ def test_transform_points_matches_the_homogeneous_product_and_inverts():
     np.testing.assert_allclose(transform_points(pts, T), homogeneous, atol=1e-12)
     np.testing.assert_allclose(transform_points(transform_points(pts, T), invert(T)), pts, atol=1e-12)
     assert transform_points(pts.reshape(5, 10, 3), T).shape == (5, 10, 3)
+
+
+def test_backproject_valid_and_pixels_agree_with_the_dense_map():
+    from cokoslam.geometry.projection import backproject_pixels, backproject_valid
+
+    K = np.array([[50.0, 0, 15.5], [0, 52.0, 11.0], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 3.0, size=(24, 32)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0
+    dense = backproject(depth, K)
+    np.testing.assert_array_equal(backproject_valid(depth, K), dense[depth > 0])
+    keep = depth > 1.0
+    np.testing.assert_array_equal(backproject_valid(depth, K, keep), dense[keep])
+    v, u = np.nonzero(keep)
+    np.testing.assert_array_equal(backproject_pixels(u, v, depth[v, u].astype(np.float64), K), dense[keep])

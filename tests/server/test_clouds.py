@@ -8,7 +8,8 @@ from cokoslam.agent.rendering import RenderConfig
 from cokoslam.agent.submap import encode_depth_png
 from cokoslam.datasets import load_dataset
 from cokoslam.gaussians.model import rgb_to_sh
-from cokoslam.server.clouds import backproject_valid, rendered_depth, rendered_view, submap_cloud, submap_colored_cloud, view_indices
+from cokoslam.geometry.projection import backproject_valid
+from cokoslam.server.clouds import rendered_depth, rendered_view, submap_cloud, submap_colored_cloud, view_indices
 from cokoslam.synth import generate_dataset
 from cokoslam.transport.messages import SubmapMessage
 
@@ -30,7 +31,7 @@ def gaussians_from_frames(seq, frames, stride=1):
         mask = np.zeros_like(depth, bool)
         mask[::stride, ::stride] = True
         depth[~mask] = 0
-        cam = backproject_valid(depth, K)
+        cam = backproject_valid(depth, K.K)
         T = seq.gt_poses[f]
         world = cam @ T[:3, :3].T + T[:3, 3]
         rgb = fr.rgb[depth > 0].astype(np.float64) / 255.0
@@ -72,7 +73,7 @@ def test_rd_cloud_matches_gt_depth(seq):
         assert colour_err < 0.08
     # The cloud is that depth back-projected in the anchor camera frame (= the agent frame here).
     pts = submap_cloud(msg, min_alpha=0.9)
-    np.testing.assert_allclose(pts, backproject_valid(rendered_view(msg, RenderConfig(), 0.9)[0], seq.intrinsics))
+    np.testing.assert_allclose(pts, backproject_valid(rendered_view(msg, RenderConfig(), 0.9)[0], seq.intrinsics.K))
     assert np.median(np.abs(pts[:, 2] - gt[rendered_view(msg, RenderConfig(), 0.9)[0] > 0]) / pts[:, 2]) < 0.015
 
 
@@ -91,7 +92,7 @@ def test_cd_cloud_is_the_backprojected_png_depth_coloured_where_the_submap_rende
     keep = g["means"][:, 0] < np.median(g["means"][:, 0])  # a cd submap has holes (what the next anchor sees went)
     msg = message(seq, "cd", depth_png=encode_depth_png(gt, 5000.0), depth_scale=5000.0, gaussians={k: v[keep] for k, v in g.items()})
     pts, colours = submap_colored_cloud(msg, min_alpha=0.9)
-    ref = backproject_valid(gt, seq.intrinsics)
+    ref = backproject_valid(gt, seq.intrinsics.K)
     assert pts.shape == ref.shape  # every camera-depth point, covered by the render or not
     assert np.abs(pts - ref).max() < 1.5 / 5000.0 * 2  # PNG quantisation (0.2 mm steps), x/y scale with z
     # Colours (for the registration's colour check) are the submap's render where it covers the pixel, NaN elsewhere.
@@ -113,7 +114,7 @@ def test_pcd_cloud_is_the_transmitted_cloud(seq):
     pc = anchor_point_cloud(kf, seq.intrinsics)
     msg = message(seq, "pcd", point_cloud=pc)
     pts, cols = submap_colored_cloud(msg)
-    np.testing.assert_allclose(pts, backproject_valid(fr.depth, seq.intrinsics), atol=1e-5)
+    np.testing.assert_allclose(pts, backproject_valid(fr.depth, seq.intrinsics.K), atol=1e-5)
     np.testing.assert_allclose(cols, pc[:, 3:6], atol=1e-6)
 
 

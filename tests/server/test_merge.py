@@ -11,7 +11,6 @@ from cokoslam.geometry.se3 import invert, make_pose, quat_wxyz_to_rotmat
 from cokoslam.server.merge import (
     RefineParams,
     merge_submaps,
-    quat_multiply_np,
     refine,
     refine_targets,
     submap_correction,
@@ -43,12 +42,6 @@ def message(agent, submap, raw, poses):
     return SubmapMessage(run_id="t", agent_id=agent, submap_id=submap, mode="rd", intrinsics=INTR, gaussians=raw,
                          keyframe_ids=np.arange(k, dtype=np.int64) + 10 * submap, keyframe_poses=np.stack(poses).astype(np.float64),
                          keyframe_features=np.eye(k, 8, dtype=np.float32))
-
-
-def test_quaternion_product_matches_rotation_matrices():
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(size=(5, 4)), rng.normal(size=(5, 4))
-    np.testing.assert_allclose(quat_wxyz_to_rotmat(quat_multiply_np(a, b)), quat_wxyz_to_rotmat(a) @ quat_wxyz_to_rotmat(b), atol=1e-10)
 
 
 def test_merge_moves_samples_of_each_gaussian_like_the_transform():

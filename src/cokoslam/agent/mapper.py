@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import GaussianModel, LearningRates
+from cokoslam.geometry.projection import backproject_pixels
 from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.losses import mapping_loss
 from cokoslam.types import Intrinsics
@@ -108,10 +109,7 @@ class Mapper:
         h, w = kf.depth.shape
         v, u = np.divmod(pixels, w)
         z = kf.depth.cpu().numpy().reshape(-1)[pixels].astype(np.float64) * self.p.seed_depth_factor
-        x = (u - self.intr.cx) / self.intr.fx * z
-        y = (v - self.intr.cy) / self.intr.fy * z
-        cam = np.stack([x, y, z], 1)
-        world = transform_points(cam, kf.T_wc)
+        world = transform_points(backproject_pixels(u, v, z, self._K), kf.T_wc)
         colors = kf.rgb.cpu().numpy().reshape(-1, 3)[pixels]
         return world, colors
 

@@ -24,22 +24,12 @@ from cokoslam.agent.checkpoint import Checkpoint, checkpoint_from_agent, save_ch
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
 from cokoslam.fileio import write_atomic
-from cokoslam.geometry.se3 import rotmat_to_quat_wxyz
+from cokoslam.geometry.trajectory_io import write_tum
 from cokoslam.progress import LineReporter, format_duration, is_terminal, rate_and_eta
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.transport.wire import encode, split_sizes
 
 log = logging.getLogger(__name__)
-
-
-def write_tum(path: Path, timestamps: list[float], poses: list[np.ndarray]) -> None:
-    """TUM trajectory: `timestamp tx ty tz qx qy qz qw` (xyzw on disk, as evo expects)."""
-    lines = []
-    for ts, T in zip(timestamps, poses):
-        w, x, y, z = rotmat_to_quat_wxyz(T[:3, :3])
-        tx, ty, tz = T[:3, 3]
-        lines.append(f"{ts:.6f} {tx:.9f} {ty:.9f} {tz:.9f} {x:.9f} {y:.9f} {z:.9f} {w:.9f}")
-    path.write_text("\n".join(lines) + "\n")
 
 
 @dataclass
@@ -58,10 +48,11 @@ class SubmapWriter:
     """Encodes each finished submap with the real wire encoder (signed with `secret` when given) and
     stores it; counts the bytes. The stored bytes are the ones the agent sends and re-sends."""
 
-    def __init__(self, folder: Path, precision: str, secret: bytes | None = None) -> None:
+    def __init__(self, folder: Path, precision: str, secret: bytes | None = None, gaussian_codec: str = "float") -> None:
         self.folder = folder
         self.precision = precision
         self.secret = secret
+        self.gaussian_codec = gaussian_codec
         self.bytes = {"payload": 0, "framing": 0}
         self.gaussians = 0
         self.messages: list[SubmapMessage] = []
@@ -69,7 +60,7 @@ class SubmapWriter:
 
     def __call__(self, msg: SubmapMessage) -> bytes:
         """Encode and store `msg`; returns its bytes."""
-        data = encode(msg, self.precision, self.secret)
+        data = encode(msg, self.precision, self.secret, gaussian_codec=self.gaussian_codec)
         framing, payload = split_sizes(data)
         self.bytes["framing"] += framing
         self.bytes["payload"] += payload
@@ -126,7 +117,7 @@ def run_agent(
     every `cokoslam.progress.LINE_INTERVAL_S` seconds (`agent_line`) and a final one.
     """
     folder = out_dir / f"agent_{agent_id}"
-    writer = SubmapWriter(folder / "submaps", cfg.transport.precision, secret)
+    writer = SubmapWriter(folder / "submaps", cfg.transport.precision, secret, cfg.transport.gaussian_codec)
 
     def emit(msg: SubmapMessage) -> None:
         data = writer(msg)

@@ -19,7 +19,7 @@ import torch
 from cokoslam.agent.mapper import Keyframe
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import GaussianModel
-from cokoslam.geometry.projection import project
+from cokoslam.geometry.projection import backproject_valid, project
 from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.transport.messages import Mode, SubmapMessage
 from cokoslam.types import Intrinsics
@@ -55,8 +55,7 @@ def anchor_point_cloud(kf: Keyframe, intr: Intrinsics) -> np.ndarray:
     """[M, 6] float32: xyz in the anchor camera frame and rgb in [0, 1] of every valid depth pixel."""
     depth = kf.depth.cpu().numpy()
     v, u = np.nonzero(depth > 0)
-    z = depth[v, u]
-    xyz = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], 1)
+    xyz = backproject_valid(depth, intr.K)
     rgb = kf.rgb.cpu().numpy()[v, u]
     return np.concatenate([xyz, rgb], 1).astype(np.float32)
 

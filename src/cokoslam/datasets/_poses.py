@@ -1,7 +1,7 @@
 """Pose-file parsers and checks shared by the loaders.
 
 All poses are camera-to-world 4x4 float64. Files on disk use TUM's xyzw quaternion order; the
-conversion here is the only place that order appears. Parsers name the file and the 1-based line of
+conversion is `cokoslam.geometry.trajectory_io.tum_to_poses`. Parsers name the file and the 1-based line of
 every problem, because a trajectory with one bad line is the common failure.
 """
 
@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from cokoslam.errors import DatasetError
 from cokoslam.geometry.se3 import rigidity_error
+from cokoslam.geometry.trajectory_io import tum_to_poses
 
 RIGIDITY_TOLERANCE = 1e-3  # max |R^T R - I|, |det R - 1|, |last row - e4| accepted from a file
 QUATERNION_NORM_TOLERANCE = 1e-2  # |‖q‖ - 1| beyond this means misread columns, not rounding
@@ -77,10 +78,7 @@ def quaternion_pose(values: np.ndarray, path: Path, line: int) -> np.ndarray:
         raise DatasetError(
             f"{path}: line {line}: quaternion norm {norm:.4g} is not 1 (expected 'tx ty tz qx qy qz qw')"
         )
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(q_xyzw / norm).as_matrix()
-    T[:3, 3] = values[:3]
-    return T
+    return tum_to_poses(np.asarray(values, np.float64)[None, :7])[0]
 
 
 def read_matrix_lines(path: Path) -> np.ndarray:

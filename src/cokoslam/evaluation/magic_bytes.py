@@ -60,6 +60,7 @@ import numpy as np
 import torch
 
 from cokoslam.datasets import MultiAgentDataset
+from cokoslam.geometry.projection import backproject_valid
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -91,9 +92,9 @@ def anchor_point_cloud(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics) -> 
     camera frame and rgb / 255, for every pixel with 0 < depth <= 100 m (row-major order).
     depth: [H, W] metres; rgb: [H, W, 3] uint8."""
     d = np.asarray(depth, dtype=np.float32)
-    v, u = np.nonzero(np.isfinite(d) & (d > 0) & (d <= DEPTH_TRUNC_M))
-    z = d[v, u].astype(np.float64)
-    xyz = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], 1)
+    keep = np.isfinite(d) & (d > 0) & (d <= DEPTH_TRUNC_M)
+    v, u = np.nonzero(keep)
+    xyz = backproject_valid(d, intr.K, keep)
     return np.concatenate([xyz, np.asarray(rgb)[v, u].astype(np.float64) / 255.0], 1)
 
 

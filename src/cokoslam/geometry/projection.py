@@ -12,6 +12,11 @@ import numpy as np
 from cokoslam.geometry.se3 import invert
 
 
+def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points [..., 3] of pixels at column u, row v [...] with depth z [...]."""
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+
+
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points [H, W, 3] of every pixel of depth [H, W] (invalid pixels give z = 0)."""
     depth = np.asarray(depth, np.float64)
@@ -19,9 +24,15 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         raise ValueError(f"depth must be [H, W], got shape {depth.shape}")
     H, W = depth.shape
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    x = (u - K[0, 2]) / K[0, 0] * depth
-    y = (v - K[1, 2]) / K[1, 1] * depth
-    return np.stack([x, y, depth], -1)
+    return backproject_pixels(u, v, depth, K)
+
+
+def backproject_valid(depth: np.ndarray, K: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points [M, 3] float64 of the pixels where `valid` [H, W] (default depth > 0),
+    in row-major pixel order (the order of `depth[valid]`)."""
+    depth = np.asarray(depth)
+    v, u = np.nonzero(depth > 0 if valid is None else valid)
+    return backproject_pixels(u, v, depth[v, u].astype(np.float64), K)
 
 
 def project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

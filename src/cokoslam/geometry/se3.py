@@ -58,27 +58,19 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
 
 
 def quat_wxyz_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """[..., 4] wxyz (normalised here) -> [..., 3, 3]."""
-    q = np.asarray(q, float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
+    """[..., 4] wxyz (normalised here; a zero quaternion raises ValueError) -> [..., 3, 3] (scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(np.asarray(q, float), scalar_first=True).as_matrix()
 
 
 def rotmat_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
-    """[3, 3] -> [4] wxyz with w >= 0 (via scipy, which uses xyzw)."""
+    """[..., 3, 3] -> [..., 4] wxyz with w >= 0 (scipy). The differentiable torch twin is
+    `cokoslam.geometry.torch_ops.rotmat_to_quat`."""
     from scipy.spatial.transform import Rotation
 
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    q = np.array([w, x, y, z])
-    return q if w >= 0 else -q
+    q = Rotation.from_matrix(np.asarray(R, float)).as_quat(scalar_first=True)
+    return np.where(q[..., :1] >= 0, q, -q)
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:

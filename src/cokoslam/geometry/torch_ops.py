@@ -21,26 +21,43 @@ def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
-    """[..., 4] wxyz (normalised here) -> [..., 3, 3]."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        -1,
-    ).reshape(q.shape[:-1] + (3, 3))
+    """[..., 4] wxyz, any norm (normalised here) -> [..., 3, 3]; a zero quaternion gives the
+    identity with a zero gradient (the rasterizer's convention for a Gaussian without rotation)."""
+    q0, q1, q2, q3 = q.unbind(-1)
+    sq = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3  # [...]
+    ok = sq > 0
+    safe = torch.sqrt(torch.where(ok, sq, torch.ones_like(sq)))  # sqrt'(0) would give NaN gradients
+    w = torch.where(ok, q0 / safe, torch.ones_like(q0))
+    x = torch.where(ok, q1 / safe, torch.zeros_like(q1))
+    y = torch.where(ok, q2 / safe, torch.zeros_like(q2))
+    z = torch.where(ok, q3 / safe, torch.zeros_like(q3))
+    rows = [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]  # fmt: skip
+    return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
 
 
 def rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:
-    """[3, 3] -> [4] wxyz (w >= 0), numerically stable branch selection."""
-    import numpy as np
-
-    from cokoslam.geometry.se3 import rotmat_to_quat_wxyz
-
-    return torch.as_tensor(rotmat_to_quat_wxyz(R.detach().cpu().numpy().astype(np.float64)), dtype=R.dtype)
+    """[..., 3, 3] proper rotations -> [..., 4] unit wxyz with w >= 0, differentiable (Shepperd:
+    the best-conditioned of four formulas per matrix). The numpy twin is `se3.rotmat_to_quat_wxyz`."""
+    m00, m01, m02 = R[..., 0, :].unbind(-1)
+    m10, m11, m12 = R[..., 1, :].unbind(-1)
+    m20, m21, m22 = R[..., 2, :].unbind(-1)
+    candidates = torch.stack(
+        [
+            torch.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
+            torch.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
+            torch.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
+            torch.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
+        ],
+        dim=-2,
+    )  # [..., 4 candidates, 4]
+    largest = torch.stack([m00 + m11 + m22, m00, m11, m22], -1).argmax(-1)  # [...]
+    q = torch.take_along_dim(candidates, largest[..., None, None].expand(largest.shape + (1, 4)), dim=-2)[..., 0, :]
+    q = q / q.norm(dim=-1, keepdim=True)
+    return torch.where(q[..., :1] < 0, -q, q)
 
 
 def transform_gaussians(
@@ -50,7 +67,7 @@ def transform_gaussians(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply a rigid transform to Gaussian centres and orientations (R_new = R_T R, i.e. q_T ⊗ q)."""
     R, t = T[:3, :3], T[:3, 3]
-    q_T = rotmat_to_quat(R).to(quats)
+    q_T = rotmat_to_quat(R.double()).to(quats)
     return means @ R.T + t, quat_multiply(q_T.expand_as(quats), quats)
 
 

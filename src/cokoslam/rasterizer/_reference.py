@@ -14,29 +14,12 @@ from __future__ import annotations
 import torch
 from torch.utils.checkpoint import checkpoint
 
+from cokoslam.geometry.torch_ops import quat_to_rotmat
 from cokoslam.rasterizer.camera import Camera
 from cokoslam.rasterizer.settings import RasterSettings, RenderOutput
 
 _MAX_RADIUS = 2.0**30  # radii are clamped to this (int32 output), as in camera.hpp
 _CHUNK_ELEMENTS = 1 << 20
-
-
-def _quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """[N, 4] wxyz, any norm -> [N, 3, 3]; a zero quaternion gives the identity (and zero gradient)."""
-    q0, q1, q2, q3 = quats.unbind(-1)
-    sq = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3  # [N]
-    ok = sq > 0
-    safe = torch.sqrt(torch.where(ok, sq, torch.ones_like(sq)))  # sqrt'(0) would give NaN gradients
-    w = torch.where(ok, q0 / safe, torch.ones_like(q0))
-    x = torch.where(ok, q1 / safe, torch.zeros_like(q1))
-    y = torch.where(ok, q2 / safe, torch.zeros_like(q2))
-    z = torch.where(ok, q3 / safe, torch.zeros_like(q3))
-    rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ]  # fmt: skip
-    return torch.stack(rows, dim=-1).reshape(-1, 3, 3)
 
 
 def _project(
@@ -63,7 +46,7 @@ def _project(
     valid = (z >= camera.near) & (z <= camera.far)
     z_safe = torch.where(valid, z, torch.ones_like(z))  # keeps culled entries finite for autograd
 
-    R = _quat_to_rotmat(quats)  # [N, 3, 3]
+    R = quat_to_rotmat(quats)  # [N, 3, 3]
     M = R * scales[:, None, :]  # R diag(s)
     cov3d = M @ M.transpose(1, 2)  # [N, 3, 3]
     V = W @ cov3d @ W.T  # camera frame

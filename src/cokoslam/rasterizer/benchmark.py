@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from cokoslam.geometry.torch_ops import rotmat_to_quat
 from cokoslam.rasterizer.camera import Camera
 
 DEFAULT_SIZES = (10_000, 50_000, 200_000)
@@ -36,25 +37,6 @@ _OBJECTS = (
     ((-1.6, 0.8, 2.2), (0.0, 1.4, 2.9)),
     ((0.5, 0.35, 1.4), (0.9, 0.65, 1.8)),
 )
-
-
-def _rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:
-    """[N, 3, 3] proper rotations -> [N, 4] wxyz (Shepperd: the best-conditioned of four formulas)."""
-    m00, m01, m02 = R[:, 0].unbind(-1)
-    m10, m11, m12 = R[:, 1].unbind(-1)
-    m20, m21, m22 = R[:, 2].unbind(-1)
-    candidates = torch.stack(
-        [
-            torch.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
-            torch.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
-            torch.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
-            torch.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
-        ],
-        dim=1,
-    )  # [N, 4 candidates, 4]
-    largest = torch.stack([m00 + m11 + m22, m00, m11, m22], -1).argmax(-1)
-    q = candidates[torch.arange(R.shape[0]), largest]
-    return q / q.norm(dim=-1, keepdim=True)
 
 
 def _cast(origins: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -113,7 +95,7 @@ def make_room_scene(
     a1 = torch.cos(phi)[:, None] * t1 + torch.sin(phi)[:, None] * t2
     a2 = torch.linalg.cross(normals, a1)
     R = torch.stack([a1, a2, normals], dim=-1)  # columns are the Gaussian's axes
-    quats = _rotmat_to_quat(R)
+    quats = rotmat_to_quat(R)
     s12 = 0.01 + 0.02 * torch.rand(n, 2, generator=gen)
     scales = torch.cat([s12, torch.full((n, 1), 0.002)], dim=-1)
     opacities = 0.3 + 0.7 * torch.rand(n, generator=gen)

@@ -33,16 +33,10 @@ import torch
 
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import GaussianModel
+from cokoslam.geometry.projection import backproject_valid
 from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
-
-
-def backproject_valid(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """[M, 3] camera-frame points of the pixels with depth > 0 (row-major pixel order)."""
-    v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    return np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], 1)
 
 
 def _model(msg: SubmapMessage) -> GaussianModel:
@@ -112,7 +106,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
         for i in view_indices(len(msg.keyframe_poses), views):
             T_wc = msg.keyframe_poses[i]
             depth, rgb = rendered_view(msg, cfg, min_alpha, T_wc, model, normalize_depth)
-            p = backproject_valid(depth, msg.intrinsics)
+            p = backproject_valid(depth, msg.intrinsics.K)
             T_av = inv_anchor @ T_wc  # this view's camera -> anchor camera
             pts.append(transform_points(p, T_av))
             cols.append(rgb[depth > 0])
@@ -122,7 +116,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
             raise ValueError(f"{where}: no transmitted depth PNG (cd needs msg.depth_png)")
         depth = decode_depth_png(msg.depth_png, msg.depth_scale, msg.intrinsics)
         if msg.n_gaussians == 0:
-            return backproject_valid(depth, msg.intrinsics), None
+            return backproject_valid(depth, msg.intrinsics.K), None
         # Colours for the registration's colour check come from the submap's own render at the
         # anchor (the Gaussians travel in every mode); without them a wrong cd loop went through
         # (measured: 6.1 m / 180 deg off, accepted). A cd submap lacks what the next anchor sees,
@@ -130,7 +124,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
         # which the colour check leaves out.
         rendered, rgb = rendered_view(msg, RenderConfig() if render_cfg is None else render_cfg, min_alpha)
         colours = np.where((rendered > 0)[..., None], rgb, np.nan)
-        return backproject_valid(depth, msg.intrinsics), colours[depth > 0]
+        return backproject_valid(depth, msg.intrinsics.K), colours[depth > 0]
     if msg.mode == "pcd":
         if msg.point_cloud is None:
             raise ValueError(f"{where}: no transmitted point cloud (pcd needs msg.point_cloud)")

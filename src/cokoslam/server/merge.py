@@ -40,6 +40,7 @@ from cokoslam.agent.rendering import RenderConfig, render_gaussians
 from cokoslam.gaussians.model import PARAM_NAMES, sh_to_rgb
 from cokoslam.geometry.projection import project
 from cokoslam.geometry.se3 import invert, rotmat_to_quat_wxyz, transform_points
+from cokoslam.geometry.torch_ops import quat_multiply
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -51,21 +52,6 @@ NodeId = tuple[int, int]  # (agent, submap)
 # ----------------------------------------------------------------------------------------------
 # coarse merge
 # ----------------------------------------------------------------------------------------------
-def quat_multiply_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b of wxyz quaternions [..., 4] (broadcasting)."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        -1,
-    )
-
-
 def submap_correction(T_merged_anchor: np.ndarray, T_agent_anchor: np.ndarray) -> np.ndarray:
     """C = T_merged_anchor @ inv(T_agent_anchor): agent-frame points of the submap -> merged frame."""
     return np.asarray(T_merged_anchor, np.float64) @ invert(np.asarray(T_agent_anchor, np.float64))
@@ -76,7 +62,7 @@ def transform_raw(raw: dict[str, np.ndarray], C: np.ndarray) -> dict[str, np.nda
     R, t = C[:3, :3], C[:3, 3]
     q_C = rotmat_to_quat_wxyz(R)
     means = np.asarray(raw["means"], np.float64) @ R.T + t
-    quats = quat_multiply_np(q_C[None], np.asarray(raw["quats"], np.float64))  # unit q_C: norms kept
+    quats = quat_multiply(torch.from_numpy(q_C[None]), torch.from_numpy(np.asarray(raw["quats"], np.float64))).numpy()  # unit q_C: norms kept
     out = {k: np.array(v, dtype=np.float32) for k, v in raw.items()}
     out["means"] = means.astype(np.float32)
     out["quats"] = quats.astype(np.float32)
@@ -182,14 +168,29 @@ def refine_targets(
     target_min_alpha: float,
     progress: bool = False,
     device: torch.device | str = "cpu",
+    companions: dict[NodeId, list[NodeId]] | None = None,
 ) -> list[RefineView]:
-    """Each included submap's own renders at its keyframes (agent frame), computed once, on `device`."""
+    """Each included submap's own renders at its keyframes (agent frame), computed once, on `device`.
+
+    `companions[node]`: other submaps *of the same agent* (same agent frame, no correction needed)
+    whose Gaussians are rendered together with the node's own for its targets. A `cd` submap was
+    sent without the Gaussians the next submap's anchor sees (they live in that next submap), so
+    alone it renders holes, or the surfaces behind them, at its own keyframes; `cd_companions`
+    gives each `cd` submap its successor (see BENCHMARKS.md, "cd mode")."""
     views = []
     todo = [m for m in submaps if (m.agent_id, m.submap_id) in corrections]
+    by_node = {(m.agent_id, m.submap_id): m for m in submaps}
     bar = tqdm(total=sum(len(m.keyframe_ids) for m in todo), desc="refine targets", unit="view", disable=not progress, dynamic_ncols=True)
     for msg in todo:
         node = (msg.agent_id, msg.submap_id)
-        p = _torch_params(msg.gaussians, device)
+        raw = msg.gaussians
+        extra = [by_node[c] for c in (companions or {}).get(node, []) if c in by_node]
+        if any(c.agent_id != msg.agent_id for c in extra):
+            raise ValueError(f"refine_targets: companions of {node} must be submaps of agent {msg.agent_id} (same agent frame)")
+        if extra:
+            raw = {k: np.concatenate([np.asarray(raw[k], np.float32)] + [np.asarray(c.gaussians[k], np.float32) for c in extra], 0)
+                   for k in PARAM_NAMES}
+        p = _torch_params(raw, device)
         C = corrections[node]
         for frame_index, T_wc in zip(msg.keyframe_ids.tolist(), msg.keyframe_poses):
             out = _render(p, msg.intrinsics, torch.as_tensor(invert(T_wc), dtype=torch.float32, device=device), render_cfg)
