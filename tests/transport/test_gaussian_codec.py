@@ -280,3 +280,85 @@ def test_decoded_submap_renders_close():
     assert psnr(ref, target) - psnr(decoded, target) <= 0.01
     assert psnr(decoded, ref) >= 58.0
     assert psnr(ref, target) - psnr(coarse, target) >= 1.0
+
+
+# ---------------------------------------------------------------------------------------------- on the wire
+def wire_submap(n: int = 300, mode: str = "rd"):
+    from cokoslam.transport.messages import SubmapMessage
+    from cokoslam.types import Intrinsics
+
+    rng = np.random.default_rng(21)
+    k = 2
+    poses = np.repeat(np.eye(4)[None], k, 0)
+    return SubmapMessage(run_id="run-1", agent_id=1, submap_id=3, mode=mode, intrinsics=Intrinsics(100.0, 100.0, 31.5, 23.5, 64, 48),
+                         gaussians=synthetic(n, seed=22), keyframe_ids=np.array([4, 9]), keyframe_poses=poses,
+                         keyframe_features=rng.normal(size=(k, 16)).astype(np.float32),
+                         point_cloud=rng.normal(size=(20, 6)).astype(np.float32) if mode == "pcd" else None)
+
+
+def reframed(data: bytes, meta_change=None, tensors_change=None) -> bytes:
+    """Re-encode a message after changing its meta or tensors (re-hashed, as an attacker would)."""
+    from safetensors.numpy import load, save
+
+    from cokoslam.transport.frame import PREFIX, pack_frame, parse_header
+
+    header, payload = parse_header(data)
+    meta, tensors = dict(header["meta"]), dict(load(bytes(payload)))
+    if meta_change:
+        meta_change(meta)
+    if tensors_change:
+        tensors_change(tensors)
+    return pack_frame(header["kind"], header["run_id"], header["agent_id"], header["submap_id"], meta, save(tensors))
+
+
+@pytest.mark.parametrize("mode", ["rd", "pcd"])
+def test_wire_option_round_trip(mode):
+    from cokoslam.transport.frame import parse_header
+    from cokoslam.transport.wire import decode, encode
+
+    msg = wire_submap(mode=mode)
+    data = encode(msg, gaussian_codec="quantized")
+    assert parse_header(data)[0]["meta"]["gaussian_codec"] == "quantized"
+    assert "gaussian_codec" not in parse_header(encode(msg))[0]["meta"]  # float messages unchanged
+    out = decode(data)
+    assert out.n_gaussians == msg.n_gaussians and (out.keyframe_ids == msg.keyframe_ids).all()
+    _, order = encode_gaussians(msg.gaussians, return_order=True)
+    assert np.abs(out.gaussians["means"] - msg.gaussians["means"][order]).max() < 1e-3
+    assert len(data) < len(encode(msg)) - 30 * msg.n_gaussians
+    with pytest.raises(ValueError, match="gaussian_codec"):
+        encode(msg, gaussian_codec="zip")
+
+
+def test_wire_option_hostile():
+    from cokoslam.transport.wire import WireError, decode, encode
+
+    data = encode(wire_submap(), gaussian_codec="quantized")
+    float_data = encode(wire_submap())
+
+    def wire_reason(d, limits=WireLimits()):
+        with pytest.raises(WireError) as e:
+            decode(d, limits)
+        return e.value.reason
+
+    assert wire_reason(reframed(data, meta_change=lambda m: m.update(gaussian_codec="lzma"))) == "bad_header"
+    assert wire_reason(reframed(data, meta_change=lambda m: m.update(gaussian_codec=["quantized"]))) == "bad_header"
+    assert wire_reason(reframed(float_data, meta_change=lambda m: m.update(gaussian_codec="quantized"))) == "missing_tensor"
+    assert wire_reason(reframed(data, meta_change=lambda m: m.pop("gaussian_codec"))) == "missing_tensor"
+    assert wire_reason(reframed(data, tensors_change=lambda t: t.update({"gaussians.means": np.zeros((300, 3), np.float32)}))) == "bad_payload"
+    assert wire_reason(reframed(data, tensors_change=lambda t: t.update({gc.WIRE_TENSOR: t[gc.WIRE_TENSOR].astype(np.float32)}))) == "bad_dtype"
+    assert wire_reason(reframed(data, tensors_change=lambda t: t.update({gc.WIRE_TENSOR: t[gc.WIRE_TENSOR][:-3]}))) == "truncated"
+    assert wire_reason(data, WireLimits(max_gaussians=299)) == "too_large"
+
+
+def test_agent_writer_and_config_pass_the_codec_down(tmp_path):
+    from cokoslam.agent.run import SubmapWriter
+    from cokoslam.config.loader import load_config
+    from cokoslam.transport.wire import decode
+
+    cfg = load_config(overrides=["transport.gaussian_codec=quantized"])
+    assert cfg.transport.gaussian_codec == "quantized" and load_config().transport.gaussian_codec == "float"
+    writer = SubmapWriter(tmp_path, cfg.transport.precision, None, cfg.transport.gaussian_codec)
+    msg = wire_submap()
+    data = writer(msg)
+    assert decode((tmp_path / "submap_0003.coko").read_bytes()).n_gaussians == msg.n_gaussians
+    assert writer.bytes["payload"] + writer.bytes["framing"] == len(data) < 20 * msg.n_gaussians + 2000

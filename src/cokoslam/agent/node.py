@@ -50,7 +50,7 @@ def build_link(cfg: CokoConfig, endpoint: str, run_id: str, agent_id: int, zenoh
     model = None
     if t.link_rate_mbit is not None or t.link_loss > 0 or t.link_duplicate > 0 or t.link_reorder > 0:
         model = LinkModel(t.link_rate_mbit, t.link_loss, seed=cfg.seed + agent_id, duplicate=t.link_duplicate, reorder=t.link_reorder)
-    return AgentLink(endpoint, run_id, agent_id, precision=t.precision, ack_timeout_s=t.ack_timeout_s,
+    return AgentLink(endpoint, run_id, agent_id, precision=t.precision, gaussian_codec=t.gaussian_codec, ack_timeout_s=t.ack_timeout_s,
                      heartbeat_s=t.heartbeat_s, link=model, connect_timeout_s=t.connect_timeout_s,
                      secret=resolve_secret(t.hmac_secret_file), zenoh_config=zenoh_config, on_acked=on_acked)
 

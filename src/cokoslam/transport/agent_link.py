@@ -33,7 +33,7 @@ import zenoh
 
 from cokoslam.errors import TransportError
 from cokoslam.transport.counters import ByteCounter
-from cokoslam.transport.encoding import PRECISIONS, encode
+from cokoslam.transport.encoding import GAUSSIAN_CODECS, PRECISIONS, encode
 from cokoslam.transport.frame import parse_header
 from cokoslam.transport.keys import AGENT_KINDS, DONE_SUBMAP_ID, decode_checked, key_expr, message_hash
 from cokoslam.transport.limits import WireError
@@ -87,15 +87,19 @@ class AgentLink:
         secret: bytes | None = None,
         zenoh_config: Path | str | None = None,
         on_acked: Callable[[str, int, str], None] | None = None,
+        gaussian_codec: str = "float",
     ) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be fp32 or fp16, got {precision!r}")
+        if gaussian_codec not in GAUSSIAN_CODECS:
+            raise ValueError(f"gaussian_codec must be float or quantized, got {gaussian_codec!r}")
         if ack_timeout_s <= 0 or heartbeat_s <= 0:
             raise ValueError("ack_timeout_s and heartbeat_s must be positive")
         self.endpoint = endpoint
         self.run_id = run_id
         self.agent_id = agent_id
         self.precision = precision
+        self.gaussian_codec = gaussian_codec
         self.ack_timeout_s = float(ack_timeout_s)
         self.heartbeat_s = float(heartbeat_s)
         self.link = link
@@ -133,9 +137,9 @@ class AgentLink:
 
     # -- sending ---------------------------------------------------------------------------------
     def send_submap(self, msg: SubmapMessage) -> str:
-        """Encode (with this link's precision and secret), then `send_encoded`. Returns the content hash."""
+        """Encode (with this link's precision, Gaussian codec and secret), then `send_encoded`. Returns the content hash."""
         self._check_own(msg)
-        return self.send_encoded(encode(msg, self.precision, self.secret))
+        return self.send_encoded(encode(msg, self.precision, self.secret, gaussian_codec=self.gaussian_codec))
 
     def send_done(self, msg: DoneMessage) -> str:
         """Like `send_submap`: the done message stays in the outbox until the server acks it."""

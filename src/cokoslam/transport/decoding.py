@@ -3,7 +3,9 @@
 Sizes are checked against `WireLimits` before anything is allocated, the safetensors header is
 parsed and checked by hand before the library reads the tensors, and every tensor's dtype, shape,
 count and finiteness is validated before a message object is built. Every rejection raises
-`WireError` with a short machine-readable `reason`.
+`WireError` with a short machine-readable `reason`. A submap whose meta says
+`gaussian_codec: quantized` carries its Gaussians as one U8 tensor, decoded under the same rules
+by `cokoslam.transport.gaussian_codec.decode_gaussians`.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 
 from cokoslam.transport.frame import int_field, num_field, parse_header, parse_json, str_field
+from cokoslam.transport.gaussian_codec import WIRE_TENSOR, decode_gaussians
 from cokoslam.transport.limits import WireError, WireLimits, require
 from cokoslam.transport.messages import (
     GAUSSIAN_FIELDS,
@@ -189,12 +192,18 @@ def _decode_submap(header: dict, meta: dict, specs: dict, payload: memoryview, l
     require(depth_scale > 0, "bad_header", "meta.depth_scale must be positive")
 
     floats = ("F32", "F16")
-    widths = {"means": 3, "quats": 4, "log_scales": 3, "f_dc": 3}
-    n = _expect(specs, "gaussians.opacity_logits", floats, 1)[0]
-    require(n <= limits.max_gaussians, "too_large", f"{n} Gaussians exceed the cap of {limits.max_gaussians}")
-    for name, w in widths.items():
-        shape = _expect(specs, f"gaussians.{name}", floats, 2)
-        require(shape == (n, w), "bad_shape", f"gaussians.{name} has shape {list(shape)}, expected [{n}, {w}]")
+    codec = meta.get("gaussian_codec", "float")
+    require(codec in ("float", "quantized"), "bad_header", f"meta.gaussian_codec {codec!r} is not float or quantized"[:100])
+    gaussian_tensors = {f"gaussians.{f}" for f in GAUSSIAN_FIELDS} if codec == "float" else {WIRE_TENSOR}
+    if codec == "float":
+        widths = {"means": 3, "quats": 4, "log_scales": 3, "f_dc": 3}
+        n = _expect(specs, "gaussians.opacity_logits", floats, 1)[0]
+        require(n <= limits.max_gaussians, "too_large", f"{n} Gaussians exceed the cap of {limits.max_gaussians}")
+        for name, w in widths.items():
+            shape = _expect(specs, f"gaussians.{name}", floats, 2)
+            require(shape == (n, w), "bad_shape", f"gaussians.{name} has shape {list(shape)}, expected [{n}, {w}]")
+    else:  # one U8 tensor, checked by gaussian_codec.decode_gaussians after loading
+        _expect(specs, WIRE_TENSOR, ("U8",), 1)
     (k,) = _expect(specs, "keyframe_ids", ("I64",), 1)
     require(1 <= k <= limits.max_keyframes, "bad_shape", f"{k} keyframes outside [1, {limits.max_keyframes}]")
     require(_expect(specs, "keyframe_poses", ("F64",), 3) == (k, 4, 4), "bad_shape", "keyframe_poses must be [K, 4, 4]")
@@ -207,12 +216,15 @@ def _decode_submap(header: dict, meta: dict, specs: dict, payload: memoryview, l
     if mode == "pcd":
         m, c = _expect(specs, "point_cloud", floats, 2)
         require(c == 6 and m <= limits.max_points, "bad_shape", f"point_cloud [{m}, {c}] must be [M <= {limits.max_points}, 6]")
-    known = {f"gaussians.{f}" for f in GAUSSIAN_FIELDS} | {"keyframe_ids", "keyframe_poses", "keyframe_features", "depth_png", "point_cloud"}
+    known = gaussian_tensors | {"keyframe_ids", "keyframe_poses", "keyframe_features", "depth_png", "point_cloud"}
     extra = set(specs) - known
     require(not extra, "bad_payload", f"unexpected tensors {sorted(extra)[:3]}")
 
     tensors = _load_tensors(payload)
-    gaussians = {f: _finite(f, tensors[f"gaussians.{f}"].astype(np.float32)) for f in GAUSSIAN_FIELDS}
+    if codec == "float":
+        gaussians = {f: _finite(f, tensors[f"gaussians.{f}"].astype(np.float32)) for f in GAUSSIAN_FIELDS}
+    else:
+        gaussians = decode_gaussians(memoryview(tensors[WIRE_TENSOR]), limits)
     poses = _finite("keyframe_poses", tensors["keyframe_poses"])
     require(_rigid(poses), "bad_pose", "keyframe_poses are not rigid transforms")
     ids = tensors["keyframe_ids"]

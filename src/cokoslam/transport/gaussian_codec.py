@@ -54,6 +54,7 @@ import numpy as np
 from cokoslam.transport.limits import WireError, WireLimits, require
 
 MAGIC = b"CKGC"
+WIRE_TENSOR = "gaussians.codec"  # the U8 tensor a submap message carries its block in (meta.gaussian_codec = "quantized")
 CODEC_VERSION = 1
 FIELDS = ("means", "quats", "log_scales", "opacity_logits", "f_dc")
 _HEADER = struct.Struct("<4sBBI5BB6f2f2fI")

@@ -14,19 +14,21 @@ One import point for the format, whose parts live in one module per job:
 - `cokoslam.transport.decoding`: `decode`, which treats its input as hostile (sizes checked against
   `WireLimits` before anything is allocated, the safetensors header checked by hand before the
   library reads the tensors, every tensor's dtype, shape, count and finiteness validated);
-- `cokoslam.transport.limits`: `WireError` (every rejection, with a short `reason`) and `WireLimits`.
+- `cokoslam.transport.limits`: `WireError` (every rejection, with a short `reason`) and `WireLimits`;
+- `cokoslam.transport.gaussian_codec`: the quantized Gaussian block of `encode(..., gaussian_codec="quantized")`
+  (config `transport.gaussian_codec`), flagged in the submap's meta and decoded under the same rules.
 """
 
 from __future__ import annotations
 
 from cokoslam.transport.decoding import decode
-from cokoslam.transport.encoding import PRECISIONS, encode
+from cokoslam.transport.encoding import GAUSSIAN_CODECS, PRECISIONS, encode
 from cokoslam.transport.frame import FRAME_VERSION, KINDS, MAGIC, content_hash, pack_frame, parse_header, sign_frame, split_sizes
 from cokoslam.transport.limits import WireError, WireLimits
 from cokoslam.transport.signing import MIN_SECRET_BYTES, SECRET_ENV, SIGNATURE_FIELD, frame_signature, read_secret_file, resolve_secret
 
 __all__ = [
-    "FRAME_VERSION", "KINDS", "MAGIC", "MIN_SECRET_BYTES", "PRECISIONS", "SECRET_ENV", "SIGNATURE_FIELD",
+    "FRAME_VERSION", "GAUSSIAN_CODECS", "KINDS", "MAGIC", "MIN_SECRET_BYTES", "PRECISIONS", "SECRET_ENV", "SIGNATURE_FIELD",
     "WireError", "WireLimits", "content_hash", "decode", "encode", "frame_signature", "pack_frame",
     "parse_header", "read_secret_file", "resolve_secret", "sign_frame", "split_sizes",
 ]
