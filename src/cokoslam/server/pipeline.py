@@ -89,7 +89,6 @@ class ServerParams:
     carve_margin_m: float = 0.05  # merge: free-space carving margin (0 = off), see merge.carve_free_space
     carve_relative_margin: float = 0.02
     carve_dedupe: bool = False
-    cd_companions: bool = True  # merge: a cd submap's targets rendered with its agent's next submap (merge.refine_targets)
 
 
 def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | None = None) -> ServerParams:
@@ -112,14 +111,6 @@ def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | 
     return ServerParams(loop, reg, r.rd_min_alpha, graph, m.min_opacity, ref, cloud_views=r.rd_views if cloud_views is None else cloud_views,
                         use_colors=r.color_check, rd_normalize_depth=r.rd_normalize_depth, registration_method=r.method,
                         carve_margin_m=m.carve_margin, carve_relative_margin=m.carve_relative_margin, carve_dedupe=m.carve_dedupe)
-
-
-def cd_companions(msgs: list[SubmapMessage]) -> dict[NodeId, list[NodeId]]:
-    """{cd submap: [the next submap of its agent]}: where the Gaussians its finalisation dropped
-    (those the next anchor sees, agent/submap.py `covisible_with`) are, in the same agent frame."""
-    nodes = {(m.agent_id, m.submap_id) for m in msgs}
-    return {(m.agent_id, m.submap_id): [(m.agent_id, m.submap_id + 1)] for m in msgs
-            if m.mode == "cd" and (m.agent_id, m.submap_id + 1) in nodes}
 
 
 @dataclass
@@ -345,7 +336,7 @@ class ServerPipeline:
 
             t0 = time.perf_counter()
             views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress,
-                                   device=self.p.refine.device, companions=cd_companions(msgs) if self.p.cd_companions else None)
+                                   device=self.p.refine.device)
             carved = 0
             if self.p.carve_margin_m > 0:
                 keep = carve_free_space(g, merged.source, merged.included, views, self.p.carve_margin_m, self.p.carve_relative_margin,
