@@ -48,10 +48,11 @@ class SubmapWriter:
     """Encodes each finished submap with the real wire encoder (signed with `secret` when given) and
     stores it; counts the bytes. The stored bytes are the ones the agent sends and re-sends."""
 
-    def __init__(self, folder: Path, precision: str, secret: bytes | None = None) -> None:
+    def __init__(self, folder: Path, precision: str, secret: bytes | None = None, gaussian_codec: str = "float") -> None:
         self.folder = folder
         self.precision = precision
         self.secret = secret
+        self.gaussian_codec = gaussian_codec
         self.bytes = {"payload": 0, "framing": 0}
         self.gaussians = 0
         self.messages: list[SubmapMessage] = []
@@ -59,7 +60,7 @@ class SubmapWriter:
 
     def __call__(self, msg: SubmapMessage) -> bytes:
         """Encode and store `msg`; returns its bytes."""
-        data = encode(msg, self.precision, self.secret)
+        data = encode(msg, self.precision, self.secret, gaussian_codec=self.gaussian_codec)
         framing, payload = split_sizes(data)
         self.bytes["framing"] += framing
         self.bytes["payload"] += payload
@@ -116,7 +117,7 @@ def run_agent(
     every `cokoslam.progress.LINE_INTERVAL_S` seconds (`agent_line`) and a final one.
     """
     folder = out_dir / f"agent_{agent_id}"
-    writer = SubmapWriter(folder / "submaps", cfg.transport.precision, secret)
+    writer = SubmapWriter(folder / "submaps", cfg.transport.precision, secret, cfg.transport.gaussian_codec)
 
     def emit(msg: SubmapMessage) -> None:
         data = writer(msg)
