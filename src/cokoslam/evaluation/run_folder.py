@@ -13,7 +13,7 @@ import numpy as np
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets import MultiAgentDataset, RGBDDataset, load_dataset
 from cokoslam.errors import CokoError
-from cokoslam.geometry.se3 import quat_wxyz_to_rotmat
+from cokoslam.geometry import trajectory_io
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.transport.wire import WireError, decode
 
@@ -25,19 +25,11 @@ class RunFolderError(CokoError):
 
 
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A TUM trajectory `t tx ty tz qx qy qz qw` (xyzw on disk) -> timestamps [N], poses [N, 4, 4]."""
+    """`geometry.trajectory_io.read_tum` (timestamps [N], poses [N, 4, 4]) with a RunFolderError."""
     try:
-        rows = np.loadtxt(path, comments="#", ndmin=2, dtype=np.float64)
-    except (OSError, ValueError) as exc:
-        raise RunFolderError(f"{path}: not a readable TUM trajectory ({exc})") from exc
-    if rows.size == 0:
-        return np.zeros(0), np.zeros((0, 4, 4))
-    if rows.shape[1] != 8:
-        raise RunFolderError(f"{path}: a TUM trajectory has 8 columns, found {rows.shape[1]}")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, 3] = rows[:, 1:4]
-    poses[:, :3, :3] = quat_wxyz_to_rotmat(rows[:, [7, 4, 5, 6]])
-    return rows[:, 0], poses
+        return trajectory_io.read_tum(path)
+    except ValueError as exc:
+        raise RunFolderError(str(exc)) from exc
 
 
 def read_gaussian_ply(path: Path) -> dict[str, np.ndarray]:
