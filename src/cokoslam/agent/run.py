@@ -149,7 +149,11 @@ def run_agent(
         keyframes += rec.decision != "skip"
         bar.set_postfix(submap=rec.submap_id, kf=keyframes, G=len(agent.submap.model))
         seconds = time.perf_counter() - t0
-        fps, eta = rate_and_eta(i + 1 - start, len(seq) - start, seconds)
+        # The rate over the frames after the first one: the first pays for warm-up (a new submap's
+        # full optimisation, first-call costs) and would skew the ETA for a long while.
+        if i == start:
+            t_first = seconds
+        fps, eta = rate_and_eta(i - start, len(seq) - start - 1, seconds - t_first)
         st = {"agent": agent_id, "frame": i + 1, "frames": len(seq), "first_frame": start, "keyframes": keyframes,
               "submap": rec.submap_id, "submaps": agent.n_submaps, "submaps_sent": len(writer.messages),
               "gaussians": len(agent.submap.model), "seconds": round(seconds, 2),
