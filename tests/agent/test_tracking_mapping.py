@@ -38,7 +38,7 @@ def test_mapping_fits_the_first_keyframe(tiny_seq):
 
 def test_compaction_removes_gaussians(tiny_seq):
     _, _, plain, _, _ = mapped_first_frame(tiny_seq)
-    _, _, compact, _, stats = mapped_first_frame(tiny_seq, compaction=CompactionParams(5e-4, 0.8, 0.005, 0.7, 0.95))
+    _, _, compact, _, stats = mapped_first_frame(tiny_seq, compaction=CompactionParams(delta=5e-4, kappa=0.8, epsilon=0.005, start=0.7, end=0.95, phase="mapping"))
     assert stats.removed_by_compaction > 0
     assert len(compact) < len(plain)
 

@@ -90,7 +90,8 @@ def scene():
 
 def params(**kw):
     reg = RegistrationParams(ransac_iterations=20000).scaled(3.0)
-    return ServerParams(LoopParams(), reg, 0.9, PoseGraphParams(), 0.005, RefineParams(8, 1e-3, 1e-2, 0.005, eval_views=2), **kw)
+    return ServerParams(loop=LoopParams(), registration=reg, pose_graph=PoseGraphParams(), refine=RefineParams(8, 1e-3, 1e-2, 0.005, eval_views=2),
+                        merge_min_opacity=0.005, **kw)
 
 
 def close(T_est, T_true, cm=2.0, deg=1.0):
@@ -201,6 +202,6 @@ def test_factory_reads_the_config(tmp_path):
     cfg.merge.refine_iterations = 7
     server = ServerPipeline(cfg, tmp_path, progress=False)
     assert server.p.registration.voxel_size == pytest.approx(0.04) and server.p.registration.icp_distance == pytest.approx(0.01)
-    assert server.p.refine.iterations == 7 and server.p.loop.rule == cfg.server.loop_rule
-    other = ServerPipeline.from_config(cfg, tmp_path, progress=False, refine_iterations=3, cloud_views=1)
-    assert other.p.refine.iterations == 3 and other.p.cloud_views == 1
+    assert server.p.refine.iterations == 7 and server.p.loop.loop_rule == cfg.server.loop_rule
+    other = ServerPipeline.from_config(cfg, tmp_path, progress=False, refine_iterations=3, rd_views=1)
+    assert other.p.refine.iterations == 3 and other.p.rd_views == 1

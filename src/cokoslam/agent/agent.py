@@ -24,6 +24,7 @@ from cokoslam.agent.odometry import RGBDOdometry
 from cokoslam.agent.rendering import RenderConfig
 from cokoslam.agent.submap import Submap, finalize_submap
 from cokoslam.agent.tracker import Tracker, TrackerParams
+from cokoslam.config.params import from_section
 from cokoslam.config.schema import CokoConfig
 from cokoslam.gaussians.model import GaussianModel, LearningRates
 from cokoslam.rasterizer import RasterSettings, resolve_device
@@ -170,20 +171,18 @@ class Agent:
 
 
 def tracker_params(cfg: CokoConfig) -> TrackerParams:
-    t = cfg.tracking
-    return TrackerParams(t.iterations, t.w_color, t.lr_rotation, t.lr_translation, t.init_error_ratio, t.extra_iterations_factor,
-                         t.filter_outlier_depth, t.outlier_depth_factor, t.alpha_power, t.mask_invalid_depth,
-                         t.converge_tol, t.converge_patience, t.select_init, t.second_odometry_gate,
-                         t.gn_iterations, t.gn_pixel_step, t.gn_fine_iterations, t.gn_huber_color, t.gn_huber_depth, t.gn_depth_outlier,
-                         t.gn_min_step)
+    return from_section(TrackerParams, cfg.tracking)
 
 
 def mapper_params(cfg: CokoConfig) -> MapperParams:
     m = cfg.mapping
     lr = LearningRates(means=m.lr_means, quats=m.lr_quats, log_scales=m.lr_scales, opacity_logits=m.lr_opacities, f_dc=m.lr_colors)
-    return MapperParams(m.iterations, m.new_submap_iterations, m.new_submap_points, m.new_submap_gradient_points, m.seed_alpha_threshold,
-                        m.seed_depth_outlier_factor, m.seed_depth_factor, m.init_opacity, m.init_scale_factor, m.prune_opacity,
-                        m.ssim_weight, m.lambda_color, m.lambda_depth, m.lambda_reg, lr, m.keyframes_per_iteration)
+    return from_section(MapperParams, m, lr=lr)
+
+
+def compaction_params(cfg: CokoConfig) -> CompactionParams | None:
+    """None when compaction.enabled is false."""
+    return from_section(CompactionParams, cfg.compaction) if cfg.compaction.enabled else None
 
 
 def render_config(cfg: CokoConfig) -> RenderConfig:
@@ -210,10 +209,7 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     if t.odometry == "open3d" and t.second_odometry_method != "none":
         second_odometry = RGBDOdometry(intrinsics.K, t.second_odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
     tracker = Tracker(tracker_params(cfg), intrinsics, odometry, rcfg, second_odometry)
-    c = cfg.compaction
-    compaction = CompactionParams(c.delta, c.kappa, c.epsilon, c.start, c.end, c.phase, c.finalize_iterations, c.finalize_kappa,
-                                  c.finalize_start, c.finalize_end) if c.enabled else None
-    mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction, seed=cfg.seed + 1000 * agent_id)
+    mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction_params(cfg), seed=cfg.seed + 1000 * agent_id)
     k = cfg.keyframing
     alpha, beta = CALIBRATED_THRESHOLDS[k.descriptor]
     alpha = alpha if k.threshold is None else k.threshold

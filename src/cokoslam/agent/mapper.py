@@ -23,6 +23,8 @@ from scipy.spatial import cKDTree
 
 from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.config.params import schema_defaults
+from cokoslam.config.schema import CompactionConfig, MappingConfig
 from cokoslam.gaussians.model import GaussianModel, LearningRates
 from cokoslam.geometry.projection import backproject_pixels
 from cokoslam.geometry.se3 import invert, transform_points
@@ -33,7 +35,12 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
+@schema_defaults(MappingConfig)
 class MapperParams:
+    """The mapping.* keys of the same names (defaults: config/schema.py MappingConfig) and the
+    learning rates (mapping.lr_*, grouped)."""
+
+    lr: LearningRates
     iterations: int
     new_submap_iterations: int
     new_submap_points: int
@@ -48,25 +55,25 @@ class MapperParams:
     lambda_color: float
     lambda_depth: float
     lambda_reg: float
-    lr: LearningRates
-    keyframes_per_iteration: int = 0
+    keyframes_per_iteration: int
 
 
 @dataclass(frozen=True)
+@schema_defaults(CompactionConfig)
 class CompactionParams:
+    """The compaction.* keys of the same names (defaults: config/schema.py CompactionConfig).
+    phase: "mapping" = in every mapping call (the paper), "finalize" = once per submap, or "both"."""
+
     delta: float
     kappa: float
     epsilon: float
     start: float
     end: float
-    # "mapping": in every mapping call (the paper) | "finalize": once per submap | "both". The
-    # finalize defaults are neutral (no steps); the tuned values live in the config (CompactionConfig).
-    phase: str = "mapping"
-    finalize_iterations: int = 0
-    finalize_kappa: float = 1.0
-    finalize_start: float = 0.0
-    finalize_end: float = 1.0
-    finalize_lr_scale: float = 1.0  # finalize phase: learning rates of all but the opacities, times this
+    phase: str
+    finalize_iterations: int
+    finalize_kappa: float
+    finalize_start: float
+    finalize_end: float
 
 
 @dataclass
@@ -243,11 +250,7 @@ class Mapper:
         if c is None or c.phase not in ("finalize", "both") or c.finalize_iterations <= 0 or len(model) == 0:
             return MappingStats(0, 0, 0, len(model), float("nan"), 0)
         phase = dataclasses.replace(c, kappa=c.finalize_kappa, start=c.finalize_start, end=c.finalize_end)
-        # The submap is converged: smaller steps for everything but the opacities (which ADMM drives)
-        # keep a fresh Adam's first full-size steps from undoing it.
-        k, lr = c.finalize_lr_scale, self.p.lr
-        lr = LearningRates(lr.means * k, lr.quats * k, lr.log_scales * k, lr.opacity_logits, lr.f_dc * k)
-        return self.optimise(model, keyframes, c.finalize_iterations, phase, current_in_every_step=False, lr=lr)
+        return self.optimise(model, keyframes, c.finalize_iterations, phase, current_in_every_step=False)
 
     def map(self, model: GaussianModel, keyframes: list[Keyframe], new_submap: bool) -> MappingStats:
         """Seed from the current keyframe (`keyframes[-1]`), then optimise over the submap's keyframes."""

@@ -35,6 +35,8 @@ import torch
 
 from cokoslam.agent.odometry import RGBDOdometry, constant_velocity
 from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.config.params import schema_defaults
+from cokoslam.config.schema import TrackingConfig
 from cokoslam.geometry.se3 import invert
 from cokoslam.geometry.torch_ops import pose_from_quat_trans, quat_multiply, transform_gaussians
 from cokoslam.gaussians.model import GaussianModel
@@ -46,7 +48,10 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
+@schema_defaults(TrackingConfig)
 class TrackerParams:
+    """The tracking.* keys of the same names (defaults: config/schema.py TrackingConfig)."""
+
     iterations: int
     w_color: float
     lr_rotation: float
@@ -57,17 +62,17 @@ class TrackerParams:
     outlier_depth_factor: float
     alpha_power: float
     mask_invalid_depth: bool
-    converge_tol: float = 0.0
-    converge_patience: int = 5
-    select_init: bool = True
-    second_odometry_gate: float = 0.02  # metres between the first odometry and constant velocity
-    gn_iterations: int = 0  # Levenberg-Marquardt steps on the pose (native normal equations), before the photometric steps
-    gn_pixel_step: int = 1  # every k-th row and column in those steps
-    gn_fine_iterations: int = 0  # then steps on every (k / 2)-th row and column
-    gn_huber_color: float = 0.01
-    gn_huber_depth: float = 0.01  # metres
-    gn_depth_outlier: float = 0.1  # metres: depth residuals above this are ignored
-    gn_min_step: float = 1e-5  # stop when the step is below this (metres and radians)
+    converge_tol: float
+    converge_patience: int
+    select_init: bool
+    second_odometry_gate: float  # metres between the first odometry and constant velocity
+    gn_iterations: int  # Levenberg-Marquardt steps on the pose (native normal equations), before the photometric steps
+    gn_pixel_step: int  # every k-th row and column in those steps
+    gn_fine_iterations: int  # then steps on every (k / 2)-th row and column
+    gn_huber_color: float
+    gn_huber_depth: float  # metres
+    gn_depth_outlier: float  # metres: depth residuals above this are ignored
+    gn_min_step: float  # stop when the step is below this (metres and radians)
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,8 @@ from typing import Literal
 import numpy as np
 
 from cokoslam.agent.rendering import RenderConfig
+from cokoslam.config.params import from_section, schema_default, schema_defaults
+from cokoslam.config.schema import MergeConfig, PoseGraphConfig, RegistrationConfig, ServerConfig
 from cokoslam.gaussians.ply import write_ply
 from cokoslam.geometry.trajectory_io import write_tum
 from cokoslam.rasterizer import resolve_device
@@ -56,61 +58,66 @@ REFERENCE_VOXEL_M = 0.02  # the reference registration voxel (RegistrationConfig
 
 
 @dataclass(frozen=True)
+@schema_defaults(ServerConfig)
 class LoopParams:
-    rule: Literal["percentile", "nearest"] = "percentile"
-    percentile: float = 50.0
-    nearest_min_cos: float = 0.95
-    skip_adjacent: bool = True
-    max_candidates: int = 3
-    rank: str = "similarity"
+    """The server.* keys of loop detection (defaults: config/schema.py ServerConfig)."""
+
+    loop_rule: Literal["percentile", "nearest"]
+    loop_percentile: float
+    loop_nearest_min_cos: float
+    skip_adjacent: bool
+    max_candidates_per_submap: int
+    loop_rank: str
 
 
 @dataclass(frozen=True)
+@schema_defaults(PoseGraphConfig)
 class PoseGraphParams:
-    robust_kernel: str = "cauchy"
-    kernel_scale: float = 1.0
-    odometry_sigma_rot: float = 0.01
-    odometry_sigma_trans: float = 0.02
-    max_iterations: int = 100
+    """The pose_graph.* keys (defaults: config/schema.py PoseGraphConfig)."""
+
+    robust_kernel: str
+    kernel_scale: float
+    odometry_sigma_rot: float
+    odometry_sigma_trans: float
+    max_iterations: int
 
 
 @dataclass(frozen=True)
+@schema_defaults(RegistrationConfig, MergeConfig)
 class ServerParams:
+    """Everything the pipeline needs: the parts above, and registration.* / merge.* keys of the same
+    names (defaults: config/schema.py); `registration_method` is registration.method,
+    `merge_min_opacity` merge.min_opacity and `carve_margin_m` merge.carve_margin."""
+
     loop: LoopParams
     registration: RegistrationParams  # already scaled by the scene scale
-    rd_min_alpha: float
     pose_graph: PoseGraphParams
-    merge_min_opacity: float
     refine: RefineParams
-    cloud_views: int = 8  # rd: keyframe renders fused into a submap's cloud (1 = the anchor view only, the paper)
-    rd_normalize_depth: bool = False  # rd: divide rendered depth by alpha (see server/clouds.py for why not by default)
-    use_colors: bool = True  # colour check in registration where clouds have colours (rd, pcd)
-    registration_method: str = "global"  # "global" (FPFH + RANSAC + ICP) | "icp_from_odometry" (the magic baseline)
-    carve_margin_m: float = 0.05  # merge: free-space carving margin (0 = off), see merge.carve_free_space
-    carve_relative_margin: float = 0.02
-    carve_dedupe: bool = False
+    merge_min_opacity: float
+    rd_min_alpha: float
+    rd_views: int  # rd: keyframe renders fused into a submap's cloud (1 = the anchor view only, the paper)
+    rd_normalize_depth: bool  # rd: divide rendered depth by alpha (see server/clouds.py for why not by default)
+    color_check: bool  # colour check in registration where clouds have colours (rd, pcd)
+    carve_relative_margin: float
+    carve_dedupe: bool
+    registration_method: str = schema_default(RegistrationConfig, "method")  # "global" | "icp_from_odometry" (the magic baseline)
+    carve_margin_m: float = schema_default(MergeConfig, "carve_margin")  # merge: free-space carving margin (0 = off)
 
 
-def server_params(cfg, refine_iterations: int | None = None, cloud_views: int | None = None) -> ServerParams:
+def server_params(cfg, refine_iterations: int | None = None, rd_views: int | None = None) -> ServerParams:
     """The factory: the only place that reads the config sections of the server.
 
-    `refine_iterations` / `cloud_views` override merge.refine_iterations / registration.rd_views
+    `refine_iterations` / `rd_views` override merge.refine_iterations / registration.rd_views
     (tests and benchmarks use small values)."""
-    s, r, g, m = cfg.server, cfg.registration, cfg.pose_graph, cfg.merge
-    loop = LoopParams(s.loop_rule, s.loop_percentile, s.loop_nearest_min_cos, s.skip_adjacent, s.max_candidates_per_submap, s.loop_rank)
-    reg = RegistrationParams(
-        voxel_size=r.voxel_size, normal_radius=r.normal_radius, fpfh_radius=r.fpfh_radius, ransac_distance=r.ransac_distance,
-        ransac_iterations=r.ransac_iterations, ransac_confidence=r.ransac_confidence, edge_length_ratio=r.edge_length_ratio,
-        icp_distance=r.icp_distance, icp_iterations=r.icp_iterations, min_fitness=r.min_fitness, max_inlier_rmse_ratio=r.max_inlier_rmse_ratio,
-        color_tolerance=r.color_tolerance, min_color_agreement=r.min_color_agreement, seed=cfg.seed,
-    ).scaled(r.scene_scale)
-    graph = PoseGraphParams(g.robust_kernel, g.kernel_scale, g.odometry_sigma_rot, g.odometry_sigma_trans, g.max_iterations)
+    r, m = cfg.registration, cfg.merge
+    reg = from_section(RegistrationParams, r, seed=cfg.seed).scaled(r.scene_scale)
     iterations = m.refine_iterations if refine_iterations is None else refine_iterations
     ref = RefineParams(iterations=iterations, lr_means=m.refine_lr_means, lr_colors=m.refine_lr_colors, prune_opacity=m.prune_opacity,
                        lr_opacity=m.refine_lr_opacities, seed=cfg.seed, device=resolve_device(m.device, cfg.raster.backend, key="merge.device"))
-    return ServerParams(loop, reg, r.rd_min_alpha, graph, m.min_opacity, ref, cloud_views=r.rd_views if cloud_views is None else cloud_views,
-                        use_colors=r.color_check, rd_normalize_depth=r.rd_normalize_depth, registration_method=r.method,
-                        carve_margin_m=m.carve_margin, carve_relative_margin=m.carve_relative_margin, carve_dedupe=m.carve_dedupe)
+    params = ServerParams(from_section(LoopParams, cfg.server), reg, from_section(PoseGraphParams, cfg.pose_graph), ref, m.min_opacity,
+                          r.rd_min_alpha, r.rd_views if rd_views is None else rd_views, r.rd_normalize_depth, r.color_check,
+                          m.carve_relative_margin, m.carve_dedupe, registration_method=r.method, carve_margin_m=m.carve_margin)
+    return params
 
 
 @dataclass
@@ -183,7 +190,7 @@ class ServerPipeline:
 
     @classmethod
     def from_config(cls, cfg, out_dir: Path, render_cfg: RenderConfig | None = None, progress: bool = True, **overrides) -> "ServerPipeline":
-        """Build from a CokoConfig; `overrides` go to `server_params` (refine_iterations, cloud_views)."""
+        """Build from a CokoConfig; `overrides` go to `server_params` (refine_iterations, rd_views)."""
         if render_cfg is None:
             from cokoslam.agent.agent import render_config
 
@@ -200,10 +207,10 @@ class ServerPipeline:
         frame, computed once and kept at the finest ICP resolution (a quarter of the coarse voxel)."""
         if node not in self.clouds:
             msg = self.submaps[node]
-            pts, cols = submap_colored_cloud(msg, self.render_cfg, self.p.rd_min_alpha, self.p.cloud_views, self.p.rd_normalize_depth)
+            pts, cols = submap_colored_cloud(msg, self.render_cfg, self.p.rd_min_alpha, self.p.rd_views, self.p.rd_normalize_depth)
             if not self.clouds and len(pts):
                 self._log_density(pts, msg.intrinsics.fx)
-            self.clouds[node] = voxel_downsample(pts, cols if self.p.use_colors else None, self.p.registration.voxel_size / 4)
+            self.clouds[node] = voxel_downsample(pts, cols if self.p.color_check else None, self.p.registration.voxel_size / 4)
         return self.clouds[node]
 
     def _log_density(self, pts: np.ndarray, fx: float) -> None:
@@ -239,7 +246,8 @@ class ServerPipeline:
 
             t0 = time.perf_counter()
             lp = self.p.loop
-            cands = detect_loops(self.descriptors[node], stored, lp.rule, lp.percentile, lp.nearest_min_cos, lp.skip_adjacent, lp.max_candidates, lp.rank)
+            cands = detect_loops(self.descriptors[node], stored, lp.loop_rule, lp.loop_percentile, lp.loop_nearest_min_cos, lp.skip_adjacent,
+                                 lp.max_candidates_per_submap, lp.loop_rank)
             self.timing["loop_detection"] += time.perf_counter() - t0
             log.info("submap %s: %d Gaussians, %d keyframes, %d loop candidates %s", node, msg.n_gaussians, len(msg.keyframe_ids),
                      len(cands), [c.target for c in cands])

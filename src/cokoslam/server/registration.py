@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cokoslam.config.params import schema_defaults
 from cokoslam.config.schema import RegistrationConfig
 from cokoslam.geometry.se3 import rotation_angle_deg
 from cokoslam.server.pose_graph import information_left_to_right
@@ -51,23 +52,27 @@ MIN_COLORED_FRACTION = 0.2
 
 
 @dataclass(frozen=True)
+@schema_defaults(RegistrationConfig)
 class RegistrationParams:
-    voxel_size: float = 0.02
-    normal_radius: float = 0.04
-    fpfh_radius: float = 0.10
-    ransac_distance: float = 0.03
-    ransac_iterations: int = 100_000
-    ransac_confidence: float = 0.999
-    edge_length_ratio: float = 0.9
-    icp_distance: float = 0.005
-    icp_iterations: int = 500
-    min_fitness: float = 0.35
-    max_inlier_rmse_ratio: float = RegistrationConfig.model_fields["max_inlier_rmse_ratio"].default  # fraction of icp_distance
+    """The registration.* keys of the same names (defaults: config/schema.py RegistrationConfig), unscaled
+    until `scaled(scene_scale)`, and a few bounds that are not configurable."""
+
+    voxel_size: float
+    normal_radius: float
+    fpfh_radius: float
+    ransac_distance: float
+    ransac_iterations: int
+    ransac_confidence: float
+    edge_length_ratio: float
+    icp_distance: float
+    icp_iterations: int
+    min_fitness: float
+    max_inlier_rmse_ratio: float  # fraction of icp_distance
+    color_tolerance: float
+    min_color_agreement: float
     max_icp_correction_m: float = 0.10
     max_icp_correction_deg: float = 10.0
     information_points: int = 200
-    color_tolerance: float = 0.05
-    min_color_agreement: float = 0.8
     seed: int = 0
 
     def scaled(self, s: float) -> "RegistrationParams":
