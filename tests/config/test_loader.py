@@ -112,3 +112,16 @@ def test_shipped_configs_load_and_round_trip(tmp_path):
 def test_unknown_config_name_lists_shipped():
     with pytest.raises(ConfigError, match="shipped: .*synthetic"):
         load_config("no_such_config")
+
+
+@pytest.mark.parametrize("key", ["transport.endpoint", "merge.use_keyframe_images"])
+def test_a_removed_key_still_loads_with_one_warning_line(tmp_path, caplog, key):
+    section, name = key.split(".")
+    old = write(tmp_path / "config.yaml", {section: {name: "x"}, "seed": 3})
+    cfg = load_config(old)
+    assert cfg.seed == 3 and name not in cfg.model_dump()[section]
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and str(old) in warnings[0] and f"'{key}' is no longer a setting" in warnings[0]
+    assert "\n" not in warnings[0]
+    cfg = load_config(None, [f"{key}=1"])  # --set too
+    assert name not in cfg.model_dump()[section]

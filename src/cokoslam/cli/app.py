@@ -18,6 +18,7 @@ import typer  # noqa: E402
 
 from cokoslam import __version__  # noqa: E402
 from cokoslam.errors import CokoError  # noqa: E402
+from cokoslam.transport import DEFAULT_ENDPOINT  # noqa: E402  (a constant: nothing heavy)
 
 app = typer.Typer(
     name="coko",
@@ -146,7 +147,7 @@ def demo(
 
 @app.command()
 def server(
-    listen: Annotated[str, typer.Option(help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447.")] = "tcp/127.0.0.1:7447",
+    listen: Annotated[str, typer.Option(help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447.")] = DEFAULT_ENDPOINT,
     out: Annotated[Path, typer.Option(help="Run folder: submap store, map, trajectories, server.json.")] = Path("runs/server"),
     config: Annotated[str, typer.Option(help="Shipped config name or YAML path (server, registration, pose_graph, merge sections).")] = "synthetic",
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,

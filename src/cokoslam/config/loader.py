@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import logging
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -18,8 +19,17 @@ from pydantic import BaseModel, ValidationError
 from cokoslam.config.schema import CokoConfig
 from cokoslam.errors import ConfigError
 
+log = logging.getLogger(__name__)
+
 INHERIT_KEY = "inherit_from"
 _MAX_INHERIT_DEPTH = 16
+
+# Keys that configs once had and that nothing reads any more: an old file (a run folder's config.yaml)
+# still loads, with one warning line naming the key, the file and why it went.
+REMOVED_KEYS = {
+    "transport.endpoint": "the server's endpoint is `coko server --listen` and `coko agent --connect`",
+    "merge.use_keyframe_images": "never implemented: the server refines against renders of each submap at its keyframes (merge.refine_targets)",
+}
 
 
 def shipped_configs_dir() -> Path:
@@ -64,11 +74,16 @@ def _read_yaml(path: Path) -> dict[str, Any]:
 
 
 def _check_keys(data: dict[str, Any], model: type[BaseModel], where: str, prefix: str = "") -> None:
-    """Reject keys the schema does not know, naming the dotted key and the file, with a suggestion."""
+    """Reject keys the schema does not know, naming the dotted key and the file, with a suggestion;
+    drop `REMOVED_KEYS` with a warning."""
     fields = model.model_fields
-    for key, value in data.items():
+    for key, value in list(data.items()):
         dotted = f"{prefix}{key}"
         if key == INHERIT_KEY and not prefix:
+            continue
+        if dotted in REMOVED_KEYS:
+            log.warning("%s: '%s' is no longer a setting (%s); ignored", where, dotted, REMOVED_KEYS[dotted])
+            del data[key]
             continue
         if key not in fields:
             close = difflib.get_close_matches(str(key), list(fields), n=1)

@@ -236,13 +236,11 @@ class MergeConfig(Section):
     refine_lr_colors: float = Field(2.5e-3, gt=0)
     refine_lr_opacities: float = Field(0.0, ge=0, description="0 = colour and position only (the paper)")
     prune_opacity: float = Field(0.005, ge=0, lt=1)
-    use_keyframe_images: bool = Field(False, description="agents also send keyframe images for refinement (counted as bytes)")
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="where the merged map's refinement runs: auto = CUDA when a GPU and gsplat are there, else CPU; cuda fails without them")
 
 
 class TransportConfig(Section):
-    endpoint: str = Field("tcp/127.0.0.1:7447", description="the server's Zenoh endpoint")
     precision: Literal["fp32", "fp16"] = "fp32"
     gaussian_codec: Literal["float", "quantized"] = Field(
         "float", description="how a submap's Gaussians travel: float = five float tensors at `precision` (56 B a Gaussian at fp32); "
@@ -254,7 +252,7 @@ class TransportConfig(Section):
     done_timeout_s: float = Field(120.0, gt=0, description="after its last frame, an agent waits this long for every acknowledgement")
     poses_timeout_s: float = Field(900.0, gt=0, description="then this long for the server's pose corrections (sent after the merge)")
     heartbeat_s: float = Field(1.0, gt=0)
-    max_message_mb: float = Field(256.0, gt=0)
+    max_message_mb: float = Field(256.0, gt=0, description="MiB: the largest message the server accepts (its decoder's and Zenoh router's cap)")
     link_rate_mbit: float | None = Field(None, gt=0, description="optional link model: rate limit in Mbit/s")
     link_loss: float = Field(0.0, ge=0, lt=1, description="optional link model: message loss rate")
     link_duplicate: float = Field(0.0, ge=0, lt=1, description="optional link model (fault injection): probability a message is sent twice")

@@ -39,12 +39,17 @@ from typing import NamedTuple
 from cokoslam.fileio import write_atomic
 from cokoslam.config.schema import CokoConfig
 from cokoslam.progress import LineReporter, format_duration, is_terminal
-from cokoslam.transport.limits import WireError
+from cokoslam.transport.limits import WireError, WireLimits
 from cokoslam.transport.messages import DoneMessage, HeartbeatMessage, Message, SubmapMessage
 
 log = logging.getLogger(__name__)
 
 POSES_VERSION = 1  # the end-of-run pose correction; a correction sent during the run would take the next version
+
+
+def wire_limits(cfg: CokoConfig) -> WireLimits:
+    """The decoder's caps with transport.max_message_mb as the largest message (MiB) the server takes."""
+    return dataclasses.replace(WireLimits(), max_message_bytes=int(cfg.transport.max_message_mb * 1024 * 1024))
 
 
 @dataclass
@@ -199,7 +204,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
     if not (out_dir / "config.yaml").exists():  # `coko eval` reads the run's config from here
         dump_config(cfg, out_dir / "config.yaml")
     secret = resolve_secret(cfg.transport.hmac_secret_file)
-    store = SubmapStore(out_dir / "store", secret=secret)
+    limits = wire_limits(cfg)
+    store = SubmapStore(out_dir / "store", limits=limits, secret=secret)
     lines = LineReporter() if progress and not is_terminal(sys.stderr) else None
     pipeline = ServerPipeline.from_config(cfg, out_dir, progress=progress and lines is None)
     t0 = time.monotonic()
@@ -250,8 +256,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         state.done.update(done)
         resumed_submaps = len(submaps)
 
-    with ServerLink(listen, run_id=run_id, secret=secret, zenoh_config=zenoh_config, ack_link=ack_link,
-                    resend_s=cfg.transport.ack_timeout_s) as link:
+    with ServerLink(listen, run_id=run_id, max_message_bytes=limits.max_message_bytes, secret=secret, zenoh_config=zenoh_config,
+                    ack_link=ack_link, resend_s=cfg.transport.ack_timeout_s) as link:
         handler = MessageHandler(store, link, state, ingest)
         log.info("server listening on %s (run %s), writing to %s", listen, run_id or "any", out_dir)
         last_activity = time.monotonic()

@@ -19,10 +19,10 @@ from pathlib import Path
 import zenoh
 
 from cokoslam.errors import TransportError
+from cokoslam.transport import DEFAULT_ENDPOINT
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _ENDPOINT_RE = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 
 
