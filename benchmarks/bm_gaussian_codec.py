@@ -59,7 +59,7 @@ def main() -> None:
     import torch
 
     from _machine import machine
-    from cokoslam.agent.rendering import RenderConfig, render_gaussians
+    from cokoslam.agent.rendering import render_gaussians
     from cokoslam.config.loader import load_config
     from cokoslam.datasets import load_dataset
     from cokoslam.evaluation.image import psnr
@@ -73,7 +73,7 @@ def main() -> None:
     print(f"machine: {machine(threads)}")
     cfg = load_config(args.run / "config.yaml") if (args.run / "config.yaml").exists() else load_config()
     r = cfg.raster
-    rcfg = RenderConfig(backend="auto", settings=RasterSettings(tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d))
+    rcfg = RasterSettings(backend="auto", tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d)
     ds = load_dataset("auto", args.dataset, resize=list(args.resize))
     files = sorted(args.run.glob("store/agent_*/submap_*.coko"))
     if not files:

@@ -92,8 +92,8 @@ def _wall_submaps():
 
 
 def test_merge_refinement_on_cuda():
-    from cokoslam.agent.rendering import RenderConfig
     from cokoslam.config import load_config
+    from cokoslam.rasterizer import RasterSettings
     from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
     from cokoslam.server.pipeline import server_params
 
@@ -101,7 +101,7 @@ def test_merge_refinement_on_cuda():
     device = torch.device("cuda", torch.cuda.current_device())
     msgs, rng = _wall_submaps()
     merged = merge_submaps(msgs, {(0, s): m.anchor_pose for s, m in enumerate(msgs)}, 0.005)
-    cfg = RenderConfig()  # auto: gsplat for the CUDA tensors
+    cfg = RasterSettings()  # auto: gsplat for the CUDA tensors
     views = refine_targets(msgs, merged.corrections, cfg, target_min_alpha=0.9, device=device)
     assert len(views) == 4 and all(v.rgb.is_cuda and v.mask.any() for v in views)
     keep = carve_free_space(merged.gaussians, merged.source, merged.included, views, 0.05, 0.02)

@@ -3,9 +3,9 @@
 import numpy as np
 import torch
 
-from cokoslam.agent.rendering import RenderConfig
 from cokoslam.agent.submap import covisible_with, visible_from
 from cokoslam.gaussians.model import GaussianModel
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.types import Intrinsics
 
 
@@ -24,8 +24,8 @@ def test_covisible_keeps_what_the_next_anchor_cannot_see():
     depth = np.full((intr.height, intr.width), 2.0)  # what the next anchor's camera observes
     depth[:, :5] = 0.0  # a strip without valid depth
     T = np.eye(4)
-    frustum = visible_from(model, intr, T, RenderConfig()).numpy()
-    seen = covisible_with(model, intr, T, depth, RenderConfig()).numpy()
+    frustum = visible_from(model, intr, T, RasterSettings()).numpy()
+    seen = covisible_with(model, intr, T, depth, RasterSettings()).numpy()
     assert frustum[300:400].mean() > 0.5 and not frustum[400]  # the frustum test (the authors' rule) takes the hidden layer too
     assert not seen[300:].any()  # hidden behind the wall, or outside the image: kept for the next submap cannot map them
     assert seen[:300].mean() > 0.9  # the wall it observes goes

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from cokoslam.agent.rendering import RenderConfig
 from cokoslam.agent.submap import encode_depth_png
 from cokoslam.datasets import load_dataset
 from cokoslam.gaussians.model import rgb_to_sh
 from cokoslam.geometry.projection import backproject_valid
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.server.clouds import rendered_depth, rendered_view, submap_cloud, submap_colored_cloud, view_indices
 from cokoslam.synth import generate_dataset
 from cokoslam.transport.messages import SubmapMessage
@@ -64,7 +64,7 @@ def test_rd_cloud_matches_gt_depth(seq):
     msg = message(seq, "rd")
     gt = seq[0].depth
     for normalize in (True, False):
-        d, rgb = rendered_view(msg, RenderConfig(), 0.9, normalize=normalize)
+        d, rgb = rendered_view(msg, RasterSettings(), 0.9, normalize=normalize)
         both = (d > 0) & (gt > 0)
         assert both.sum() > 0.8 * (gt > 0).sum()  # the alpha mask keeps most of the image
         rel = np.abs(d[both] - gt[both]) / gt[both]
@@ -73,16 +73,16 @@ def test_rd_cloud_matches_gt_depth(seq):
         assert colour_err < 0.08
     # The cloud is that depth back-projected in the anchor camera frame (= the agent frame here).
     pts = submap_cloud(msg, min_alpha=0.9)
-    np.testing.assert_allclose(pts, backproject_valid(rendered_view(msg, RenderConfig(), 0.9)[0], seq.intrinsics.K))
-    assert np.median(np.abs(pts[:, 2] - gt[rendered_view(msg, RenderConfig(), 0.9)[0] > 0]) / pts[:, 2]) < 0.015
+    np.testing.assert_allclose(pts, backproject_valid(rendered_view(msg, RasterSettings(), 0.9)[0], seq.intrinsics.K))
+    assert np.median(np.abs(pts[:, 2] - gt[rendered_view(msg, RasterSettings(), 0.9)[0] > 0]) / pts[:, 2]) < 0.015
 
 
 def test_alpha_mask_drops_uncovered_pixels(seq):
     g = gaussians_from_frames(seq, [0])
     keep = g["means"][:, 0] < np.median(g["means"][:, 0])  # only half the scene has Gaussians
     msg = message(seq, "rd", gaussians={k: v[keep] for k, v in g.items()})
-    d = rendered_depth(msg, RenderConfig(), 0.9)
-    full = rendered_depth(message(seq, "rd"), RenderConfig(), 0.9)
+    d = rendered_depth(msg, RasterSettings(), 0.9)
+    full = rendered_depth(message(seq, "rd"), RasterSettings(), 0.9)
     assert 0.2 * (full > 0).sum() < (d > 0).sum() < 0.8 * (full > 0).sum()
 
 
@@ -96,7 +96,7 @@ def test_cd_cloud_is_the_backprojected_png_depth_coloured_where_the_submap_rende
     assert pts.shape == ref.shape  # every camera-depth point, covered by the render or not
     assert np.abs(pts - ref).max() < 1.5 / 5000.0 * 2  # PNG quantisation (0.2 mm steps), x/y scale with z
     # Colours (for the registration's colour check) are the submap's render where it covers the pixel, NaN elsewhere.
-    covered = (rendered_view(msg, RenderConfig(), 0.9)[0] > 0)[gt > 0]
+    covered = (rendered_view(msg, RasterSettings(), 0.9)[0] > 0)[gt > 0]
     assert colours.shape == pts.shape and 0.2 < covered.mean() < 0.8
     assert np.isfinite(colours[covered]).all() and np.isnan(colours[~covered]).all()
     assert np.abs(colours[covered] - seq[0].rgb[gt > 0][covered] / 255.0).mean() < 0.08

@@ -5,9 +5,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from cokoslam.agent.rendering import RenderConfig
 from cokoslam.gaussians.model import rgb_to_sh
 from cokoslam.geometry.se3 import invert, make_pose, quat_wxyz_to_rotmat
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.server.merge import (
     RefineParams,
     merge_submaps,
@@ -103,7 +103,7 @@ def test_refine_does_not_lower_psnr_against_its_targets_and_keeps_inputs():
     msgs = scene_submaps(rng, None)
     poses = {(0, s): m.anchor_pose for s, m in enumerate(msgs)}
     merged = merge_submaps(msgs, poses, 0.005)
-    cfg = RenderConfig()
+    cfg = RasterSettings()
     views = refine_targets(msgs, merged.corrections, cfg, target_min_alpha=0.9)
     assert len(views) == 4 and all(v.mask.any() for v in views)
     # Spoil the merged colours: the refinement must bring them back toward the submaps' renders.
@@ -127,13 +127,13 @@ def test_refine_targets_use_corrected_poses():
     msgs = scene_submaps(rng, None)[:1]
     X = pose([40, 10, -5], [2.0, -1.0, 0.5])
     merged = merge_submaps(msgs, {(0, 0): X @ msgs[0].anchor_pose}, 0.005)
-    views = refine_targets(msgs, merged.corrections, RenderConfig(), 0.5)
-    assert target_psnr(merged.gaussians, views, RenderConfig()) > 40.0
+    views = refine_targets(msgs, merged.corrections, RasterSettings(), 0.5)
+    assert target_psnr(merged.gaussians, views, RasterSettings()) > 40.0
     np.testing.assert_allclose(invert(views[0].viewmat.double().numpy()), X @ msgs[0].keyframe_poses[0], atol=1e-5)
 
 
 def test_refine_with_nothing_to_do():
-    res = refine({k: v[:0] for k, v in random_raw(1, np.random.default_rng(0)).items()}, [], RefineParams(5, 1e-3, 1e-2, 0.005), RenderConfig())
+    res = refine({k: v[:0] for k, v in random_raw(1, np.random.default_rng(0)).items()}, [], RefineParams(5, 1e-3, 1e-2, 0.005), RasterSettings())
     assert res.pruned == 0 and len(res.gaussians["means"]) == 0 and res.psnr_before is None
 
 

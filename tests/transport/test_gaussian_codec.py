@@ -252,7 +252,8 @@ def test_decoded_submap_renders_close():
     is 0.01 dB), and its render is 64.2 dB from the fp32 render (bound 58 dB); a coarse setting loses
     9.3 dB, so the test can tell."""
     torch = pytest.importorskip("torch")
-    from cokoslam.agent.rendering import RenderConfig, render_gaussians
+    from cokoslam.agent.rendering import render_gaussians
+    from cokoslam.rasterizer import RasterSettings
     from cokoslam.evaluation.image import psnr
     from cokoslam.gaussians.model import GaussianModel
     from cokoslam.types import Intrinsics
@@ -271,7 +272,7 @@ def test_decoded_submap_renders_close():
     def render(r):
         m = GaussianModel.from_raw({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in r.items()})
         with torch.no_grad():
-            return render_gaussians(m.means, m.quats, m.scales, m.opacities, m.colors, intr, torch.eye(4), RenderConfig()).rgb.clamp(0, 1)
+            return render_gaussians(m.means, m.quats, m.scales, m.opacities, m.colors, intr, torch.eye(4), RasterSettings()).rgb.clamp(0, 1)
 
     ref = render(raw)
     target = (ref + torch.from_numpy(np.random.default_rng(1).normal(0, 0.02, ref.shape).astype(np.float32))).clamp(0, 1)

@@ -21,7 +21,6 @@ import torch
 from cokoslam.agent.keyframer import Keyframer
 from cokoslam.agent.mapper import CompactionParams, Keyframe, Mapper, MapperParams
 from cokoslam.agent.odometry import RGBDOdometry
-from cokoslam.agent.rendering import RenderConfig
 from cokoslam.agent.submap import Submap, finalize_submap
 from cokoslam.agent.tracker import Tracker, TrackerParams
 from cokoslam.config.params import from_section
@@ -69,7 +68,7 @@ class Agent:
         keyframer: Keyframer,
         descriptor: Callable[[np.ndarray, tuple[int, int]], np.ndarray],
         mode: str,
-        render_cfg: RenderConfig,
+        render_cfg: RasterSettings,
         emit: Callable[[SubmapMessage], None],
         needs_every_descriptor: bool,
         dtype: torch.dtype = torch.float32,
@@ -185,9 +184,9 @@ def compaction_params(cfg: CokoConfig) -> CompactionParams | None:
     return from_section(CompactionParams, cfg.compaction) if cfg.compaction.enabled else None
 
 
-def render_config(cfg: CokoConfig) -> RenderConfig:
+def render_config(cfg: CokoConfig) -> RasterSettings:
     r = cfg.raster
-    return RenderConfig(backend=r.backend, settings=RasterSettings(tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d))
+    return RasterSettings(backend=r.backend, tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d)
 
 
 def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrinsics, emit: Callable[[SubmapMessage], None], descriptor=None) -> Agent:

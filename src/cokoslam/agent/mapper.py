@@ -22,13 +22,14 @@ import torch
 from scipy.spatial import cKDTree
 
 from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA
-from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.agent.rendering import render_gaussians
 from cokoslam.config.params import schema_defaults
 from cokoslam.config.schema import CompactionConfig, MappingConfig
 from cokoslam.gaussians.model import GaussianModel, LearningRates
 from cokoslam.geometry.projection import backproject_pixels
 from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.losses import mapping_loss
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.types import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -102,7 +103,7 @@ class MappingStats:
 
 
 class Mapper:
-    def __init__(self, params: MapperParams, intrinsics: Intrinsics, render_cfg: RenderConfig, compaction: CompactionParams | None, seed: int = 0) -> None:
+    def __init__(self, params: MapperParams, intrinsics: Intrinsics, render_cfg: RasterSettings, compaction: CompactionParams | None, seed: int = 0) -> None:
         self.p = params
         self.intr = intrinsics
         self.render_cfg = render_cfg
@@ -180,9 +181,8 @@ class Mapper:
 
     def view_loss(self, model: GaussianModel, kf: Keyframe) -> torch.Tensor:
         out = self._render(model, kf)
-        settings = self.render_cfg.settings
         return mapping_loss(out.rgb, out.depth, kf.rgb, kf.depth, self.p.ssim_weight, self.p.lambda_color,
-                            self.p.lambda_depth, num_threads=settings.num_threads if settings is not None else 0)
+                            self.p.lambda_depth, num_threads=self.render_cfg.num_threads)
 
     def regulariser(self, model: GaussianModel) -> torch.Tensor:
         s = model.scales

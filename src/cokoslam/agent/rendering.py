@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from cokoslam.rasterizer import Camera, RasterSettings, RenderOutput, render
 from cokoslam.types import Intrinsics
 
 
-@dataclass(frozen=True)
-class RenderConfig:
-    backend: str = "auto"
-    settings: RasterSettings | None = None
+# Transitional, for a colleague's file in flight (tests/server/test_merge_cd.py says RenderConfig()): the runtime
+# render settings are one type, RasterSettings (backend included). Remove once it says RasterSettings.
+RenderConfig = RasterSettings
 
 
 def camera_for(intr: Intrinsics, viewmat: torch.Tensor) -> Camera:
@@ -28,6 +25,6 @@ def render_gaussians(
     colors: torch.Tensor,  # [N, 3]
     intr: Intrinsics,
     viewmat: torch.Tensor,  # [4, 4] world-to-camera
-    cfg: RenderConfig,
+    settings: RasterSettings,
 ) -> RenderOutput:
-    return render(means, quats, scales, opacities, colors, camera_for(intr, viewmat), cfg.settings, backend=cfg.backend)
+    return render(means, quats, scales, opacities, colors, camera_for(intr, viewmat), settings)

@@ -17,10 +17,11 @@ import numpy as np
 import torch
 
 from cokoslam.agent.mapper import Keyframe
-from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.agent.rendering import render_gaussians
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.projection import backproject_valid, project
 from cokoslam.geometry.se3 import invert, transform_points
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.transport.messages import Mode, SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -66,7 +67,7 @@ COVISIBLE_MARGIN_M = 0.05
 
 
 @torch.no_grad()
-def visible_from(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, render_cfg: RenderConfig) -> torch.Tensor:
+def visible_from(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, render_cfg: RasterSettings) -> torch.Tensor:
     """[N] bool: Gaussians whose footprint lands in the image seen from T_wc (occlusion ignored)."""
     viewmat = torch.as_tensor(invert(T_wc), dtype=model.dtype, device=model.device)
     out = render_gaussians(model.means, model.quats, model.scales, model.opacities, model.colors, intr, viewmat, render_cfg)
@@ -74,7 +75,7 @@ def visible_from(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, rende
 
 
 @torch.no_grad()
-def covisible_with(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, depth: np.ndarray, render_cfg: RenderConfig,
+def covisible_with(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, depth: np.ndarray, render_cfg: RasterSettings,
                    margin: float = COVISIBLE_MARGIN_M) -> torch.Tensor:
     """[N] bool: Gaussians the camera at T_wc actually sees: in its image (`visible_from`) and on the
     surface its depth [H, W] observes at the centre's pixel, not hidden behind it.
@@ -104,7 +105,7 @@ def finalize_submap(
     run_id: str,
     agent_id: int,
     intr: Intrinsics,
-    render_cfg: RenderConfig,
+    render_cfg: RasterSettings,
     next_anchor_pose: np.ndarray | None = None,
     next_anchor_depth: np.ndarray | None = None,
 ) -> SubmapMessage:

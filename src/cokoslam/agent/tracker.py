@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from cokoslam.agent.odometry import RGBDOdometry, constant_velocity
-from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.agent.rendering import render_gaussians
 from cokoslam.config.params import schema_defaults
 from cokoslam.config.schema import TrackingConfig
 from cokoslam.geometry.se3 import invert
@@ -85,7 +85,7 @@ class TrackingResult:
 
 
 class Tracker:
-    def __init__(self, params: TrackerParams, intrinsics: Intrinsics, odometry: RGBDOdometry | None, render_cfg: RenderConfig,
+    def __init__(self, params: TrackerParams, intrinsics: Intrinsics, odometry: RGBDOdometry | None, render_cfg: RasterSettings,
                  second_odometry: RGBDOdometry | None = None) -> None:
         self.p = params
         self.intr = intrinsics
@@ -180,7 +180,7 @@ class Tracker:
         model = _on_cpu(model)  # the native kernel takes CPU tensors: a CPU copy of a CUDA submap
         dtype = model.dtype
         viewmat0 = torch.as_tensor(invert(T_init), dtype=dtype)
-        settings = self.render_cfg.settings if self.render_cfg.settings is not None else RasterSettings()
+        settings = self.render_cfg
         with torch.no_grad():
             means0, quats0 = transform_gaussians(viewmat0, model.means.detach(), model.quats.detach())
         scales, opac, colors = model.scales.detach(), model.opacities.detach(), model.colors.detach()

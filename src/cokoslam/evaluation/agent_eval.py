@@ -8,12 +8,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.agent.rendering import render_gaussians
 from cokoslam.datasets.base import RGBDDataset
 from cokoslam.evaluation.image import depth_l1_cm, psnr, ssim
 from cokoslam.evaluation.trajectory import ate
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.se3 import invert
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.transport.messages import SubmapMessage
 
 
@@ -35,7 +36,7 @@ def trajectory_ate_cm(poses: list[np.ndarray], seq: RGBDDataset) -> float | None
 
 
 @torch.no_grad()
-def submap_render_metrics(messages: list[SubmapMessage], seq: RGBDDataset, render_cfg: RenderConfig) -> RenderMetrics:
+def submap_render_metrics(messages: list[SubmapMessage], seq: RGBDDataset, render_cfg: RasterSettings) -> RenderMetrics:
     """Each submap rendered at each of its keyframe poses vs that frame's images (training views)."""
     p, s, d = [], [], []
     for msg in messages:

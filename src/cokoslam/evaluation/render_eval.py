@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.agent.rendering import render_gaussians
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets import MultiAgentDataset, RGBDDataset
 from cokoslam.evaluation.image import depth_l1_cm, ms_ssim, ms_ssim_scales, psnr, ssim
@@ -57,7 +57,7 @@ def _model_tensors(raw: dict[str, np.ndarray]) -> GaussianModel:
 
 
 @torch.no_grad()
-def _render_view(model: GaussianModel, seq: RGBDDataset, view: View, cfg: RenderConfig) -> tuple[dict[str, float], RenderSample]:
+def _render_view(model: GaussianModel, seq: RGBDDataset, view: View, cfg: RasterSettings) -> tuple[dict[str, float], RenderSample]:
     """Render one view and score it against the dataset frame (PSNR, SSIM, MS-SSIM, LPIPS, depth L1)."""
     frame = seq[view.frame]
     viewmat = torch.as_tensor(invert(view.T_wc), dtype=torch.float32)
@@ -87,7 +87,7 @@ def _summarise(scores: list[dict[str, float]]) -> dict[str, float | None]:
 
 
 def render_merged_map(
-    raw: dict[str, np.ndarray], views: list[View], ds: MultiAgentDataset, cfg: RenderConfig,
+    raw: dict[str, np.ndarray], views: list[View], ds: MultiAgentDataset, cfg: RasterSettings,
     max_views: int = DEFAULT_MAX_VIEWS, progress: bool = True, sequences: dict[int, RGBDDataset] | None = None,
 ) -> tuple[dict, list[RenderSample]]:
     """render.train: the merged map at every k-th merged keyframe; also a few samples for the plot.
@@ -114,7 +114,7 @@ def render_merged_map(
 
 
 def render_agent_submaps(
-    messages: dict[int, list[SubmapMessage]], ds: MultiAgentDataset, cfg: RenderConfig,
+    messages: dict[int, list[SubmapMessage]], ds: MultiAgentDataset, cfg: RasterSettings,
     max_views: int = DEFAULT_MAX_VIEWS, progress: bool = True, headline_agents: list[int] | None = None,
 ) -> dict:
     """render.agents_submaps: each submap at its own keyframes with the agent's own poses (the
@@ -143,12 +143,12 @@ def render_agent_submaps(
 
 
 
-def render_config(cfg: CokoConfig) -> RenderConfig:
+def render_config(cfg: CokoConfig) -> RasterSettings:
     """The run's raster settings on this machine's CPU (evaluation renders CPU tensors; a run made
     with gsplat is evaluated with whichever CPU backend is available)."""
     r = cfg.raster
     backend = r.backend if r.backend in ("auto", "cpu", "torch") else "auto"
-    return RenderConfig(backend=backend, settings=RasterSettings(tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d))
+    return RasterSettings(backend=backend, tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d)
 
 
 
@@ -224,7 +224,7 @@ def _lpips_note() -> str:
 
 def evaluate_render(
     run_dir: Path, ds: MultiAgentDataset, keyframes_merged: Keyframes, messages: dict[int, list[SubmapMessage]],
-    merged: list[int], reference: int, cfg: RenderConfig, max_views: int, progress: bool, notes: list[str],
+    merged: list[int], reference: int, cfg: RasterSettings, max_views: int, progress: bool, notes: list[str],
 ) -> tuple[RenderSection, list[RenderSample], dict[str, np.ndarray] | None]:
     """metrics.render, with the render samples and the map (read once: train, held-out, non-keyframe
     views and the plots) for the plots."""

@@ -45,7 +45,6 @@ from pathlib import Path
 
 import numpy as np
 
-from cokoslam.agent.rendering import RenderConfig
 from cokoslam.config.loader import load_config
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets import MultiAgentDataset, RGBDDataset
@@ -64,6 +63,7 @@ from cokoslam.evaluation.run_folder import (
     read_store, read_tum, run_agent_ids,
 )
 from cokoslam.evaluation.run_metrics import METRICS_SCHEMA, AgentEntry, RunMetrics, json_safe
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.transport.messages import SubmapMessage
 
 log = logging.getLogger(__name__)
@@ -93,7 +93,7 @@ class _Run:
     server: dict
     cfg: CokoConfig
     ds: MultiAgentDataset
-    render_cfg: RenderConfig
+    render_cfg: RasterSettings
     reference: int
     merged: list[int]
     ids: list[int]  # every agent the run knows of

@@ -25,7 +25,7 @@ def render(
     colors: torch.Tensor,  # [N, 3]
     camera: Camera,
     settings: RasterSettings | None = None,
-    backend: str = "auto",
+    backend: str | None = None,
 ) -> RenderOutput:
     """Render N 3D Gaussians into one view; differentiable w.r.t. every Gaussian input.
 
@@ -34,13 +34,14 @@ def render(
     `camera.viewmat` is not differentiated by the cpu backend: to get camera-pose gradients,
     transform the Gaussians in torch (means' = R means + t, quats' = q_cam * quats) and render
     with an identity viewmat. All tensors share one dtype (float32 or float64) and one device.
+    `backend` (auto, cpu, torch, gsplat) defaults to `settings.backend`.
     """
     settings = RasterSettings() if settings is None else settings
     if not isinstance(settings, RasterSettings):
         raise ValueError(f"settings must be a RasterSettings, got {type(settings).__name__}")
     check_gaussians(means, quats, scales, opacities, colors)
     check_camera(camera, means.device)
-    name = resolve_backend(backend, means.device)
+    name = resolve_backend(settings.backend if backend is None else backend, means.device)
     if name == "cpu":
         if camera.viewmat.requires_grad:
             raise ValueError(

@@ -20,6 +20,8 @@ class RasterSettings:
     eps2d: low-pass filter added to the diagonal of every 2D covariance, in pixels^2.
     alpha_min: alphas below this are skipped. alpha_max: alphas are capped at this.
     transmittance_min: a pixel stops before the Gaussian that would bring T to <= this.
+    backend: what `render` uses unless its `backend=` argument says otherwise (auto, cpu, torch,
+        gsplat); the config section `raster` (RasterConfig) is read into one of these.
     """
 
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -29,6 +31,7 @@ class RasterSettings:
     alpha_min: float = 1.0 / 255.0
     alpha_max: float = 0.99
     transmittance_min: float = 1e-4
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         bg = self.background
@@ -52,6 +55,8 @@ class RasterSettings:
             raise ValueError(
                 f"RasterSettings needs 0 < alpha_min < alpha_max < 1, got {self.alpha_min}, {self.alpha_max}"
             )
+        if not isinstance(self.backend, str):
+            raise ValueError(f"RasterSettings.backend must be a backend name, got {self.backend!r}")
         if not 0 <= self.transmittance_min < 1:
             raise ValueError(f"RasterSettings.transmittance_min must be in [0, 1), got {self.transmittance_min}")
 

@@ -31,10 +31,11 @@ import cv2
 import numpy as np
 import torch
 
-from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.agent.rendering import render_gaussians
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.projection import backproject_valid
 from cokoslam.geometry.se3 import invert, transform_points
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -46,7 +47,7 @@ def _model(msg: SubmapMessage) -> GaussianModel:
 
 
 @torch.no_grad()
-def rendered_view(msg: SubmapMessage, render_cfg: RenderConfig, min_alpha: float, T_wc: np.ndarray | None = None,
+def rendered_view(msg: SubmapMessage, render_cfg: RasterSettings, min_alpha: float, T_wc: np.ndarray | None = None,
                   model: GaussianModel | None = None, normalize: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Depth [H, W] (0 where alpha < min_alpha) and colour [H, W, 3] of the submap seen from T_wc
     (agent frame; default: the anchor). `normalize`: depth and colour divided by alpha."""
@@ -64,7 +65,7 @@ def rendered_view(msg: SubmapMessage, render_cfg: RenderConfig, min_alpha: float
     return np.where(keep, depth, 0.0), np.clip(rgb, 0.0, 1.0)
 
 
-def rendered_depth(msg: SubmapMessage, render_cfg: RenderConfig, min_alpha: float, T_wc: np.ndarray | None = None) -> np.ndarray:
+def rendered_depth(msg: SubmapMessage, render_cfg: RasterSettings, min_alpha: float, T_wc: np.ndarray | None = None) -> np.ndarray:
     """[H, W] alpha-normalised depth seen from T_wc (default: the anchor), 0 where alpha < min_alpha."""
     return rendered_view(msg, render_cfg, min_alpha, T_wc)[0]
 
@@ -90,7 +91,7 @@ def decode_depth_png(png: bytes, depth_scale: float, intr: Intrinsics) -> np.nda
     return raw.astype(np.float64) / depth_scale
 
 
-def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = None, min_alpha: float = 0.9, views: int = 1,
+def submap_colored_cloud(msg: SubmapMessage, render_cfg: RasterSettings | None = None, min_alpha: float = 0.9, views: int = 1,
                          normalize_depth: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Points [M, 3] float64 in the anchor camera frame, and colours [M, 3] in [0, 1] (None: a cd
     submap without Gaussians, or a pcd cloud without rgb columns).
@@ -99,7 +100,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
     """
     where = f"submap ({msg.agent_id}, {msg.submap_id}), mode {msg.mode}"
     if msg.mode == "rd":
-        cfg = RenderConfig() if render_cfg is None else render_cfg
+        cfg = RasterSettings() if render_cfg is None else render_cfg
         model = _model(msg)
         inv_anchor = invert(msg.anchor_pose)
         pts, cols = [], []
@@ -122,7 +123,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
         # (measured: 6.1 m / 180 deg off, accepted). A cd submap lacks what the next anchor sees,
         # so its render has holes: every camera-depth point stays, uncovered ones get NaN colours,
         # which the colour check leaves out.
-        rendered, rgb = rendered_view(msg, RenderConfig() if render_cfg is None else render_cfg, min_alpha)
+        rendered, rgb = rendered_view(msg, RasterSettings() if render_cfg is None else render_cfg, min_alpha)
         colours = np.where((rendered > 0)[..., None], rgb, np.nan)
         return backproject_valid(depth, msg.intrinsics.K), colours[depth > 0]
     if msg.mode == "pcd":
@@ -136,7 +137,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = N
     raise ValueError(f"{where}: unknown transmission mode")
 
 
-def submap_cloud(msg: SubmapMessage, render_cfg: RenderConfig | None = None, min_alpha: float = 0.9, views: int = 1) -> np.ndarray:
+def submap_cloud(msg: SubmapMessage, render_cfg: RasterSettings | None = None, min_alpha: float = 0.9, views: int = 1) -> np.ndarray:
     """[M, 3] float64 registration cloud of `msg` in its anchor camera frame (mode = msg.mode)."""
     return submap_colored_cloud(msg, render_cfg, min_alpha, views)[0]
 

@@ -36,11 +36,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cokoslam.agent.rendering import RenderConfig, render_gaussians
+from cokoslam.agent.rendering import render_gaussians
 from cokoslam.gaussians.model import PARAM_NAMES, sh_to_rgb
 from cokoslam.geometry.projection import project
 from cokoslam.geometry.se3 import invert, rotmat_to_quat_wxyz, transform_points
 from cokoslam.geometry.torch_ops import quat_multiply
+from cokoslam.rasterizer import RasterSettings
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -153,7 +154,7 @@ def _torch_params(raw: dict[str, np.ndarray], device: torch.device | str = "cpu"
     return {k: torch.tensor(np.asarray(v), dtype=torch.float32, device=device) for k, v in raw.items()}
 
 
-def _render(p: dict[str, torch.Tensor], intr: Intrinsics, viewmat: torch.Tensor, cfg: RenderConfig, subset: torch.Tensor | None = None):
+def _render(p: dict[str, torch.Tensor], intr: Intrinsics, viewmat: torch.Tensor, cfg: RasterSettings, subset: torch.Tensor | None = None):
     if subset is not None:
         p = {k: v[subset] for k, v in p.items()}
     return render_gaussians(p["means"], p["quats"], torch.exp(p["log_scales"]), torch.sigmoid(p["opacity_logits"]), sh_to_rgb(p["f_dc"]),
@@ -164,7 +165,7 @@ def _render(p: dict[str, torch.Tensor], intr: Intrinsics, viewmat: torch.Tensor,
 def refine_targets(
     submaps: list[SubmapMessage],
     corrections: dict[NodeId, np.ndarray],
-    render_cfg: RenderConfig,
+    render_cfg: RasterSettings,
     target_min_alpha: float,
     progress: bool = False,
     device: torch.device | str = "cpu",
@@ -248,7 +249,7 @@ def carve_free_space(gaussians: dict[str, np.ndarray], source: np.ndarray, inclu
     return keep
 
 
-def view_loss(p: dict[str, torch.Tensor], view: RefineView, render_cfg: RenderConfig, lambda_depth: float) -> torch.Tensor:
+def view_loss(p: dict[str, torch.Tensor], view: RefineView, render_cfg: RasterSettings, lambda_depth: float) -> torch.Tensor:
     out = _render(p, view.intrinsics, view.viewmat, render_cfg, view.subset)
     m = view.mask
     n = m.sum().clamp_min(1)
@@ -258,7 +259,7 @@ def view_loss(p: dict[str, torch.Tensor], view: RefineView, render_cfg: RenderCo
 
 
 @torch.no_grad()
-def target_psnr(raw: dict[str, np.ndarray], views: list[RefineView], render_cfg: RenderConfig) -> float:
+def target_psnr(raw: dict[str, np.ndarray], views: list[RefineView], render_cfg: RasterSettings) -> float:
     """Mean PSNR of the model against the targets on the targets' masks (the refinement's own objective)."""
     if not views:
         return float("nan")
@@ -290,7 +291,7 @@ def refine(
     gaussians: dict[str, np.ndarray],
     views: list[RefineView],
     params: RefineParams,
-    render_cfg: RenderConfig,
+    render_cfg: RasterSettings,
     progress: bool = False,
 ) -> RefineResult:
     """Optimise colours (f_dc) and positions (and opacities if lr_opacity > 0) against the submap

@@ -35,12 +35,11 @@ from typing import Literal
 
 import numpy as np
 
-from cokoslam.agent.rendering import RenderConfig
 from cokoslam.config.params import from_section, schema_default, schema_defaults
 from cokoslam.config.schema import MergeConfig, PoseGraphConfig, RegistrationConfig, ServerConfig
 from cokoslam.gaussians.ply import write_ply
 from cokoslam.geometry.trajectory_io import write_tum
-from cokoslam.rasterizer import resolve_device
+from cokoslam.rasterizer import RasterSettings, resolve_device
 from cokoslam.server.clouds import submap_colored_cloud, voxel_downsample
 from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
 from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
@@ -160,7 +159,7 @@ def _unit_rows(a: np.ndarray) -> np.ndarray:
 class ServerPipeline:
     """The server's state and work, fed with decoded submaps; thread-safe (one lock)."""
 
-    def __init__(self, cfg_or_params, out_dir: Path, render_cfg: RenderConfig | None = None, progress: bool = True) -> None:
+    def __init__(self, cfg_or_params, out_dir: Path, render_cfg: RasterSettings | None = None, progress: bool = True) -> None:
         """`cfg_or_params`: a CokoConfig (read once, by `server_params`) or ready ServerParams."""
         if isinstance(cfg_or_params, ServerParams):
             params = cfg_or_params
@@ -172,7 +171,7 @@ class ServerPipeline:
                 render_cfg = render_config(cfg_or_params)
         self.p = params
         self.out_dir = Path(out_dir)
-        self.render_cfg = RenderConfig() if render_cfg is None else render_cfg
+        self.render_cfg = RasterSettings() if render_cfg is None else render_cfg
         self.progress = progress
         g = params.pose_graph
         self.graph = PoseGraph(g.robust_kernel, g.kernel_scale, g.odometry_sigma_rot, g.odometry_sigma_trans, g.max_iterations)
@@ -189,7 +188,7 @@ class ServerPipeline:
         self._lock = threading.RLock()
 
     @classmethod
-    def from_config(cls, cfg, out_dir: Path, render_cfg: RenderConfig | None = None, progress: bool = True, **overrides) -> "ServerPipeline":
+    def from_config(cls, cfg, out_dir: Path, render_cfg: RasterSettings | None = None, progress: bool = True, **overrides) -> "ServerPipeline":
         """Build from a CokoConfig; `overrides` go to `server_params` (refine_iterations, rd_views)."""
         if render_cfg is None:
             from cokoslam.agent.agent import render_config
