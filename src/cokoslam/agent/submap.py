@@ -4,7 +4,11 @@ Transmission modes:
   rd  - Gaussians + keyframe poses + keyframe features only (the server renders depth itself);
   cd  - also the anchor keyframe's depth as a lossless 16-bit PNG, and the Gaussians the next
         submap's first keyframe sees (on its observed depth, `covisible_with`) are dropped: that
-        region is mapped again there;
+        region is mapped again there. The paper's rule drops every Gaussian visible from that
+        keyframe; ours keeps those hidden behind its observed surface (the next submap never
+        maps them). Either way a cd submap alone is not a picture of what its keyframes saw: the
+        server renders its merge targets together with the next submap of the agent, which holds
+        what was dropped (server/pipeline.py `cd_companions`; BENCHMARKS.md, "cd mode");
   pcd - also the anchor keyframe's coloured point cloud (the MAGiC-SLAM baseline).
 """
 

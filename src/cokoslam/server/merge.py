@@ -169,14 +169,29 @@ def refine_targets(
     target_min_alpha: float,
     progress: bool = False,
     device: torch.device | str = "cpu",
+    companions: dict[NodeId, list[NodeId]] | None = None,
 ) -> list[RefineView]:
-    """Each included submap's own renders at its keyframes (agent frame), computed once, on `device`."""
+    """Each included submap's own renders at its keyframes (agent frame), computed once, on `device`.
+
+    `companions[node]`: other submaps *of the same agent* (same agent frame, no correction needed)
+    whose Gaussians are rendered together with the node's own for its targets. A `cd` submap was
+    sent without the Gaussians the next submap's anchor sees (they live in that next submap), so
+    alone it renders holes, or the surfaces behind them, at its own keyframes; `cd_companions`
+    gives each `cd` submap its successor (see BENCHMARKS.md, "cd mode")."""
     views = []
     todo = [m for m in submaps if (m.agent_id, m.submap_id) in corrections]
+    by_node = {(m.agent_id, m.submap_id): m for m in submaps}
     bar = tqdm(total=sum(len(m.keyframe_ids) for m in todo), desc="refine targets", unit="view", disable=not progress, dynamic_ncols=True)
     for msg in todo:
         node = (msg.agent_id, msg.submap_id)
-        p = _torch_params(msg.gaussians, device)
+        raw = msg.gaussians
+        extra = [by_node[c] for c in (companions or {}).get(node, []) if c in by_node]
+        if any(c.agent_id != msg.agent_id for c in extra):
+            raise ValueError(f"refine_targets: companions of {node} must be submaps of agent {msg.agent_id} (same agent frame)")
+        if extra:
+            raw = {k: np.concatenate([np.asarray(raw[k], np.float32)] + [np.asarray(c.gaussians[k], np.float32) for c in extra], 0)
+                   for k in PARAM_NAMES}
+        p = _torch_params(raw, device)
         C = corrections[node]
         for frame_index, T_wc in zip(msg.keyframe_ids.tolist(), msg.keyframe_poses):
             out = _render(p, msg.intrinsics, torch.as_tensor(invert(T_wc), dtype=torch.float32, device=device), render_cfg)

@@ -101,6 +101,7 @@ class ServerParams:
     carve_dedupe: bool
     registration_method: str = schema_default(RegistrationConfig, "method")  # "global" | "icp_from_odometry" (the magic baseline)
     carve_margin_m: float = schema_default(MergeConfig, "carve_margin")  # merge: free-space carving margin (0 = off)
+    cd_companions: bool = True  # merge: a cd submap's targets rendered with its agent's next submap (merge.refine_targets)
 
 
 def server_params(cfg, refine_iterations: int | None = None, rd_views: int | None = None) -> ServerParams:
@@ -117,6 +118,14 @@ def server_params(cfg, refine_iterations: int | None = None, rd_views: int | Non
                           r.rd_min_alpha, r.rd_views if rd_views is None else rd_views, r.rd_normalize_depth, r.color_check,
                           m.carve_relative_margin, m.carve_dedupe, registration_method=r.method, carve_margin_m=m.carve_margin)
     return params
+
+
+def cd_companions(msgs: list[SubmapMessage]) -> dict[NodeId, list[NodeId]]:
+    """{cd submap: [the next submap of its agent]}: where the Gaussians its finalisation dropped
+    (those the next anchor sees, agent/submap.py `covisible_with`) are, in the same agent frame."""
+    nodes = {(m.agent_id, m.submap_id) for m in msgs}
+    return {(m.agent_id, m.submap_id): [(m.agent_id, m.submap_id + 1)] for m in msgs
+            if m.mode == "cd" and (m.agent_id, m.submap_id + 1) in nodes}
 
 
 @dataclass
@@ -343,7 +352,7 @@ class ServerPipeline:
 
             t0 = time.perf_counter()
             views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress,
-                                   device=self.p.refine.device)
+                                   device=self.p.refine.device, companions=cd_companions(msgs) if self.p.cd_companions else None)
             carved = 0
             if self.p.carve_margin_m > 0:
                 keep = carve_free_space(g, merged.source, merged.included, views, self.p.carve_margin_m, self.p.carve_relative_margin,
