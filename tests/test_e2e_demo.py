@@ -26,12 +26,18 @@ def test_two_agents_merge_over_zenoh(tmp_path):
     assert json.loads((run / "metrics.json").read_text()) == metrics
     assert metrics["merge"]["merged_agents"] == [0, 1], metrics["merge"]
     assert metrics["merge"]["loops_accepted"] >= 1
+    # Bounds at about twice the errors measured with this setting (two runs: RPE 5.25 and 4.63 cm,
+    # 0.57 and 0.53 deg; merged keyframe ATE 1.99 and 1.79 cm; own-frame ATE 1.62 / 1.04 and
+    # 1.57 / 1.09 cm; PSNR 29.0 dB at the keyframes and 26.1 / 26.0 at the held-out views: the PSNR
+    # bounds 2 dB below), so that a real regression fails.
     rpe = metrics["merge"]["relative_pose_error"]["1"]
-    assert rpe["trans_cm"] < 10.0 and rpe["rot_deg"] < 3.0, rpe
-    assert metrics["render"]["train"]["psnr"] > 22.0, metrics["render"]
+    assert rpe["trans_cm"] < 10.0 and rpe["rot_deg"] < 1.2, rpe
+    assert metrics["merge"]["keyframe_ate"]["rmse_cm"] < 4.0, metrics["merge"]["keyframe_ate"]
+    assert metrics["render"]["train"]["psnr"] > 27.0, metrics["render"]
+    assert metrics["render"]["held_out"]["psnr"] > 24.0 and metrics["render"]["held_out"]["views"] >= 30, metrics["render"]
     for agent in ("0", "1"):
         a = metrics["agents"][agent]
-        assert a["bytes_sent"] > 0 and a["keyframes"] > 0 and a["ate_rmse_cm"] < 3.0, a
+        assert a["bytes_sent"] > 0 and a["keyframes"] > 0 and a["ate_rmse_cm"] < 3.2, a
     for name in ("map.ply", "map_coarse.ply", "report.md", "trajectories/agent_0.tum", "trajectories/agent_1.tum"):
         assert (run / name).stat().st_size > 0, name
     assert list((run / "plots").glob("*.png"))
