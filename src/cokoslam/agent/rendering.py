@@ -8,11 +8,6 @@ from cokoslam.rasterizer import Camera, RasterSettings, RenderOutput, render
 from cokoslam.types import Intrinsics
 
 
-# Transitional, for a colleague's file in flight (tests/server/test_merge_cd.py says RenderConfig()): the runtime
-# render settings are one type, RasterSettings (backend included). Remove once it says RasterSettings.
-RenderConfig = RasterSettings
-
-
 def camera_for(intr: Intrinsics, viewmat: torch.Tensor) -> Camera:
     return Camera(viewmat=viewmat, fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy, width=intr.width, height=intr.height)
 
