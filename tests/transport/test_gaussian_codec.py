@@ -356,8 +356,9 @@ def test_agent_writer_and_config_pass_the_codec_down(tmp_path):
     from cokoslam.config.loader import load_config
     from cokoslam.transport.wire import decode
 
-    cfg = load_config(overrides=["transport.gaussian_codec=quantized"])
-    assert cfg.transport.gaussian_codec == "quantized" and load_config().transport.gaussian_codec == "float"
+    cfg = load_config()  # the default
+    assert cfg.transport.gaussian_codec == "quantized"
+    assert load_config(overrides=["transport.gaussian_codec=float"]).transport.gaussian_codec == "float"
     writer = SubmapWriter(tmp_path, cfg.transport.precision, None, cfg.transport.gaussian_codec)
     msg = wire_submap()
     data = writer(msg)

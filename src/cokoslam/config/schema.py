@@ -243,10 +243,11 @@ class MergeConfig(Section):
 class TransportConfig(Section):
     precision: Literal["fp32", "fp16"] = "fp32"
     gaussian_codec: Literal["float", "quantized"] = Field(
-        "float", description="how a submap's Gaussians travel: float = five float tensors at `precision` (56 B a Gaussian at fp32); "
-                             "quantized = transport/gaussian_codec.py (16-bit positions on the submap's box, smallest-three "
-                             "quaternions, 8-bit scales, opacity and colours, Morton order, LZMA2): 11.6 B a Gaussian on the demo, "
-                             "0.004 dB below fp32 per submap (BENCHMARKS.md \"Gaussian codec\")")
+        "quantized", description="how a submap's Gaussians travel: quantized (the default) = transport/gaussian_codec.py (16-bit "
+                                 "positions on the submap's box, smallest-three quaternions, 8-bit scales, opacity and colours, "
+                                 "Morton order, LZMA2): 11.6 B a Gaussian on the demo, 0.004 dB below fp32 per submap and the same "
+                                 "merged map (32.49 vs 32.48 dB, server replayed on the same submaps; BENCHMARKS.md \"Gaussian codec\"); "
+                                 "float = five float tensors at `precision` (56 B a Gaussian at fp32)")
     ack_timeout_s: float = Field(5.0, gt=0, description="resend a submap not acknowledged within this")
     connect_timeout_s: float = Field(30.0, gt=0, description="an agent gives up when the server is not reachable within this")
     done_timeout_s: float = Field(120.0, gt=0, description="after its last frame, an agent waits this long for every acknowledgement")
