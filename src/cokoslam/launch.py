@@ -78,7 +78,9 @@ def _spawn(name: str, args: list[str], log: Path, threads: int) -> Proc:
 
 def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: bool = True, timeout_s: float | None = None) -> dict:
     """Run server + agents as processes; returns server.json. Raises LaunchError on any failure.
-    `progress`: bars on stderr when it is a terminal, else lines (`agent_line`, `server_line`)."""
+    `progress`: bars on stderr when it is a terminal, else lines (`agent_line`, `server_line`).
+    Over 80 lines: start the processes, watch them with the progress display, and the shutdown and
+    error paths, in the order they happen."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 

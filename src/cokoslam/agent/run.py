@@ -106,6 +106,8 @@ def run_agent(
     secret: bytes | None = None,
 ) -> tuple[AgentRunResult, Agent, SubmapWriter]:
     """Run one agent over its whole sequence and write its folder under `out_dir`.
+    Over 80 lines: set-up, the frame loop with its checkpoints and progress, and the folder's files
+    are one run's lifetime, read in order.
 
     Every finished submap is encoded once (signed with `secret` when given), stored in
     agent_<id>/submaps (the agent's own copy) and, when `send` is given, those same bytes are

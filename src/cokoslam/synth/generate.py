@@ -197,6 +197,9 @@ def generate_dataset(
     The same arguments always give byte-identical files, whatever `workers` is (rendering
     processes; None = 2 for long runs when the machine has 2 cores, else 1). An output folder
     from an earlier run is overwritten; any other non-empty folder is refused (ValueError).
+    `test_views` held-out views per agent go to agent_<i>/test (0: none).
+    Over 80 lines: plan the paths and test views, render (here or in worker processes), write the
+    manifest and plots, as one sequence that reads in order.
     """
     from tqdm import tqdm
 

@@ -278,7 +278,8 @@ class _Builder:
 
 
 def build_scene(seed: int = 0) -> Scene:
-    """The room and furniture for `seed` (the same seed always gives the same scene)."""
+    """The room and furniture for `seed` (the same seed always gives the same scene).
+    Over 80 lines: the furniture is placed piece by piece, each a few lines, as a list to read."""
     b = _Builder(seed)
     rng = b.rng
     W, D = rng.uniform(8.4, 9.0), rng.uniform(6.8, 7.4)
