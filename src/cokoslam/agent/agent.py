@@ -27,6 +27,7 @@ from cokoslam.config.params import from_section
 from cokoslam.config.schema import CokoConfig
 from cokoslam.gaussians.model import GaussianModel, LearningRates
 from cokoslam.rasterizer import RasterSettings, resolve_device
+from cokoslam.rasterizer.pinhole import settings_from
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics, RGBDFrame
 
@@ -185,8 +186,7 @@ def compaction_params(cfg: CokoConfig) -> CompactionParams | None:
 
 
 def render_config(cfg: CokoConfig) -> RasterSettings:
-    r = cfg.raster
-    return RasterSettings(backend=r.backend, tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d)
+    return settings_from(cfg.raster)
 
 
 def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrinsics, emit: Callable[[SubmapMessage], None], descriptor=None) -> Agent:

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from cokoslam.agent.rendering import render_gaussians
+from cokoslam.rasterizer.pinhole import render_gaussians
 from cokoslam.datasets.base import RGBDDataset
 from cokoslam.evaluation.image import depth_l1_cm, psnr, ssim
 from cokoslam.evaluation.trajectory import ate

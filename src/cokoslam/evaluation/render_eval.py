@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cokoslam.agent.rendering import render_gaussians
+from cokoslam.rasterizer.pinhole import render_gaussians
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets import MultiAgentDataset, RGBDDataset
 from cokoslam.evaluation.image import depth_l1_cm, ms_ssim, ms_ssim_scales, psnr, ssim

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import torch
 
-from cokoslam.agent.rendering import render_gaussians
+from cokoslam.rasterizer.pinhole import render_gaussians
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.projection import backproject_valid
 from cokoslam.geometry.se3 import invert, transform_points

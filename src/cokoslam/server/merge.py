@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cokoslam.agent.rendering import render_gaussians
+from cokoslam.rasterizer.pinhole import render_gaussians
 from cokoslam.gaussians.model import PARAM_NAMES, sh_to_rgb
 from cokoslam.geometry.projection import project
 from cokoslam.geometry.se3 import invert, rotmat_to_quat_wxyz, transform_points

@@ -175,9 +175,9 @@ class ServerPipeline:
         else:
             params = server_params(cfg_or_params)
             if render_cfg is None:
-                from cokoslam.agent.agent import render_config
+                from cokoslam.rasterizer.pinhole import settings_from
 
-                render_cfg = render_config(cfg_or_params)
+                render_cfg = settings_from(cfg_or_params.raster)
         self.p = params
         self.out_dir = Path(out_dir)
         self.render_cfg = RasterSettings() if render_cfg is None else render_cfg
@@ -200,9 +200,9 @@ class ServerPipeline:
     def from_config(cls, cfg, out_dir: Path, render_cfg: RasterSettings | None = None, progress: bool = True, **overrides) -> "ServerPipeline":
         """Build from a CokoConfig; `overrides` go to `server_params` (refine_iterations, rd_views)."""
         if render_cfg is None:
-            from cokoslam.agent.agent import render_config
+            from cokoslam.rasterizer.pinhole import settings_from
 
-            render_cfg = render_config(cfg)
+            render_cfg = settings_from(cfg.raster)
         return cls(server_params(cfg, **overrides), out_dir, render_cfg, progress)
 
     # ----- incremental part ---------------------------------------------------------------------
