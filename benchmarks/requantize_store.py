@@ -28,7 +28,7 @@ def main() -> int:
     for path in files:
         data = path.read_bytes()
         msg = decode(data)
-        quantized = encode(decode(data), gaussian_codec="quantized") if msg.kind == "submap" else data
+        quantized = encode(msg, gaussian_codec="quantized") if msg.kind == "submap" else data
         rel = path.relative_to(src)
         for name, payload in (("float", encode(msg, gaussian_codec="float")), ("quantized", quantized)):
             target = out / name / rel

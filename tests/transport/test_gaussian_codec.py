@@ -108,7 +108,8 @@ def test_smallest_three_edge_cases(q, bits):
     step = 2 / math.sqrt(2) / ((1 << bits) - 2)
     assert abs(np.linalg.norm(out) - 1) < 1e-6
     assert np.abs(out - ref).max() <= 3 * step + 1e-6
-    assert 1 - abs(float((out @ ref.T)[0, 0])) <= 18 * step * step + 1e-6  # the same rotation: 1 - |cos| <= |dq|^2 / 2
+    cos = abs(float((out @ ref.T)[0, 0]))  # the same rotation: 1 - |cos| <= |dq|^2 / 2
+    assert cos >= 1 - 18 * step * step - 1e-6
     if np.count_nonzero(np.abs(ref) > 1e-6) == 1:  # axis-aligned: exact (0 is a level)
         assert np.allclose(out, ref, atol=1e-7)
 

@@ -4,15 +4,15 @@ each agent's own submaps at their keyframes (render.agents_submaps, the baseline
 
 from __future__ import annotations
 
+
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from cokoslam.rasterizer.pinhole import render_gaussians
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets import MultiAgentDataset, RGBDDataset
 from cokoslam.evaluation.image import depth_l1_cm, ms_ssim, ms_ssim_scales, psnr, ssim
@@ -24,6 +24,7 @@ from cokoslam.evaluation.trajectory import ate
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.se3 import invert
 from cokoslam.rasterizer import RasterSettings
+from cokoslam.rasterizer.pinhole import render_gaussians, settings_from
 from cokoslam.transport.messages import SubmapMessage
 
 DEFAULT_MAX_VIEWS = 60  # rendered views per evaluation set (merged map; agents' submaps)
@@ -146,9 +147,8 @@ def render_agent_submaps(
 def render_config(cfg: CokoConfig) -> RasterSettings:
     """The run's raster settings on this machine's CPU (evaluation renders CPU tensors; a run made
     with gsplat is evaluated with whichever CPU backend is available)."""
-    r = cfg.raster
-    backend = r.backend if r.backend in ("auto", "cpu", "torch") else "auto"
-    return RasterSettings(backend=backend, tile_size=r.tile_size, num_threads=r.num_threads, eps2d=r.eps2d)
+    settings = settings_from(cfg.raster)
+    return settings if settings.backend in ("auto", "cpu", "torch") else replace(settings, backend="auto")
 
 
 
