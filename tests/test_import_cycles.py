@@ -19,7 +19,7 @@ LAYERS = (
     ("evaluation",),
     ("agent", "server"),
     ("losses",),
-    ("config", "datasets", "features", "rasterizer", "synth", "transport"),
+    ("config", "datasets", "features", "live", "rasterizer", "synth", "transport"),
     ("errors", "fileio", "gaussians", "geometry", "progress", "types"),
 )
 

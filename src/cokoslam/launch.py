@@ -76,6 +76,18 @@ def _spawn(name: str, args: list[str], log: Path, threads: int) -> Proc:
     return Proc(name, popen, log)
 
 
+def start_live_view(cfg: CokoConfig) -> None:
+    """With live.enabled: fail now, in this process, when rerun-sdk is missing, and start the viewer
+    (live.viewer) before the server and the agents, so that every process finds it up."""
+    if not cfg.live.enabled:
+        return
+    from cokoslam.config.params import from_section
+    from cokoslam.live import LiveSettings, ensure_viewer, require_rerun
+
+    require_rerun()
+    ensure_viewer(from_section(LiveSettings, cfg.live))
+
+
 def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: bool = True, timeout_s: float | None = None) -> dict:
     """Run server + agents as processes; returns server.json. Raises LaunchError on any failure.
     `progress`: bars on stderr when it is a terminal, else lines (`agent_line`, `server_line`).
@@ -88,6 +100,7 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
     from cokoslam.config.loader import dump_config
     from cokoslam.server.node import final_server_line, server_line
 
+    start_live_view(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
     config_path = run_dir / "config.yaml"
@@ -193,6 +206,9 @@ def run_and_evaluate(cfg: CokoConfig, run_dir: Path, progress: bool = True, time
         _say("eval", f"done in {format_duration(time.monotonic() - t_eval)}")
     print(format_table(metrics))
     print(f"run folder: {run_dir} (report.md, metrics.json, map.ply, plots/) in {time.monotonic() - t0:.0f} s")
+    if cfg.live.enabled:
+        name = cfg.live.recording
+        print(f"live view recordings: replay with  rerun {run_dir / name} {run_dir}/agent_*/{name}")
     return metrics
 
 
@@ -238,6 +254,7 @@ def run_agents_locally(cfg: CokoConfig, out_dir: Path, progress: bool = True) ->
     missing = [i for i in ids if i not in ds.agents]
     if missing:
         raise ValueError(f"agents {missing} not in the dataset (it has {sorted(ds.agents)})")
+    start_live_view(cfg)
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_config(cfg, out_dir / "config.yaml")
     run_id = out_dir.name

@@ -21,10 +21,12 @@ from tqdm import tqdm
 
 from cokoslam.agent.agent import Agent, build_agent
 from cokoslam.agent.checkpoint import Checkpoint, checkpoint_from_agent, save_checkpoint
+from cokoslam.config.params import from_section
 from cokoslam.config.schema import CokoConfig
 from cokoslam.datasets.base import RGBDDataset
 from cokoslam.fileio import write_atomic
 from cokoslam.geometry.trajectory_io import write_tum
+from cokoslam.live import LiveRecorder, LiveSettings, viewer_is_up, viewer_url
 from cokoslam.progress import LineReporter, format_duration, is_terminal, rate_and_eta
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.transport.wire import encode, split_sizes
@@ -90,6 +92,22 @@ def agent_line(st: dict) -> str:
             f"{'?' if fps is None else f'{fps:.2f}'} frame/s, {format_duration(st.get('seconds'))}, ETA {format_duration(eta)}")
 
 
+def agent_live_recorder(cfg: CokoConfig, folder: Path, run_id: str, agent_id: int) -> LiveRecorder | None:
+    """The agent's live view (None when live.enabled is false): its keyframe thumbnails in
+    agent_<id>/<live.recording>, recording id = the run id (as the server's), and in the viewer
+    when one is already up (an agent never starts one)."""
+    if not cfg.live.enabled:
+        return None
+    settings = from_section(LiveSettings, cfg.live)
+    url = None
+    if settings.viewer != "none":
+        if viewer_is_up(settings.port):
+            url = viewer_url(settings.port)
+        else:
+            log.warning("agent %d: live view: no Rerun viewer at %s; thumbnails go to the file only", agent_id, viewer_url(settings.port))
+    return LiveRecorder(folder / settings.recording, run_id, url, settings.thumbnail_width)
+
+
 def run_agent(
     cfg: CokoConfig,
     seq: RGBDDataset,
@@ -127,6 +145,7 @@ def run_agent(
             send(data)
 
     agent = build_agent(cfg, agent_id, run_id, seq.intrinsics, emit, descriptor=descriptor)
+    live = agent_live_recorder(cfg, folder, run_id, agent_id)
     if checkpoint:
         agent.on_submap_finished = lambda a: save_checkpoint(folder, checkpoint_from_agent(a, len(seq)))
     start = 0
@@ -147,8 +166,11 @@ def run_agent(
     keyframes = sum(r.decision != "skip" for r in agent.records)
     st: dict = {}
     for i in bar:
-        rec = agent.process(seq[i])
+        frame = seq[i]
+        rec = agent.process(frame)
         keyframes += rec.decision != "skip"
+        if live is not None and rec.decision != "skip":
+            live.log_keyframe(agent_id, rec.frame_index, frame.rgb)
         bar.set_postfix(submap=rec.submap_id, kf=keyframes, G=len(agent.submap.model))
         seconds = time.perf_counter() - t0
         # The rate over the frames after the first one: the first pays for warm-up (a new submap's
@@ -165,6 +187,8 @@ def run_agent(
         if lines is not None:
             lines.report(key, lambda: agent_line(st))
     agent.finish()
+    if live is not None:
+        live.close()
     if checkpoint:  # a kill from here on only re-sends what is unacked
         save_checkpoint(folder, checkpoint_from_agent(agent, len(seq)))
     seconds = time.perf_counter() - t0

@@ -67,11 +67,19 @@ def _parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _load(config: str, dataset: Optional[Path], set_: Optional[list[str]], preset: Optional[str] = None):
+LIVE_HELP = "Live view in Rerun (needs the rerun-sdk package): open the viewer and record RUN/live.rrd; the same as --set live.enabled=true --set live.viewer=spawn."
+
+
+def _live_overrides(live: bool) -> list[str]:
+    """--live as config overrides, put before --set so that --set live.viewer=web still wins."""
+    return ["live.enabled=true", "live.viewer=spawn"] if live else []
+
+
+def _load(config: str, dataset: Optional[Path], set_: Optional[list[str]], preset: Optional[str] = None, live: bool = False):
     from cokoslam.config import load_config
     from cokoslam.config.presets import preset_overrides
 
-    overrides = preset_overrides(preset) + list(set_ or [])
+    overrides = preset_overrides(preset) + _live_overrides(live) + list(set_ or [])
     if dataset is not None:
         overrides.append(f"dataset.path={dataset}")
     return load_config(config, overrides)
@@ -85,6 +93,7 @@ def run(
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
     agents_only: Annotated[bool, typer.Option("--agents-only", help="No server: run the agents one after another in this process and evaluate each alone.")] = False,
     preset: Annotated[Optional[str], typer.Option(help="Apply a named set of overrides before --set (magic: the MAGiC-SLAM-like baseline).")] = None,
+    live: Annotated[bool, typer.Option("--live", help=LIVE_HELP)] = False,
 ) -> None:
     """A whole multi-agent run on this machine: a server and one process per agent over Zenoh on
     loopback, then the evaluation (metrics.json, report.md, plots/).
@@ -93,7 +102,7 @@ def run(
     """
     import time
 
-    cfg = _load(config, dataset, set_, preset)
+    cfg = _load(config, dataset, set_, preset, live)
     out = out or Path("runs") / f"{cfg.name}{'-' + preset if preset else ''}-{time.strftime('%Y%m%d-%H%M%S')}"
     if agents_only:
         _run_agents_only(cfg, out)
@@ -129,6 +138,7 @@ def demo(
     frames: Annotated[int, typer.Option(min=20, help="Frames per agent in the synthetic scene.")] = 300,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
     preset: Annotated[Optional[str], typer.Option(help="Apply a named set of overrides before --set (magic: the MAGiC-SLAM-like baseline).")] = None,
+    live: Annotated[bool, typer.Option("--live", help=LIVE_HELP)] = False,
 ) -> None:
     """The embedded default: make (or reuse) a synthetic multi-agent scene, run a server and one
     process per agent over Zenoh on loopback, merge, evaluate, print the tables, write the report.
@@ -142,7 +152,7 @@ def demo(
     from cokoslam.config.presets import preset_overrides
 
     default_out = Path("runs") / f"demo-{agents}a{'-' + preset if preset else ''}"
-    run_demo(agents=agents, frames=frames, out=out or default_out, overrides=preset_overrides(preset) + list(set_ or []))
+    run_demo(agents=agents, frames=frames, out=out or default_out, overrides=preset_overrides(preset) + _live_overrides(live) + list(set_ or []))
 
 
 @app.command()
@@ -156,6 +166,7 @@ def server(
     run_id: Annotated[Optional[str], typer.Option(help="Accept only this run id (default: any).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress (else bars on a terminal, a line every 5 s when stderr is not one).")] = False,
     zenoh_config: Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config merged under ours (TLS, auth, access control; docs/deployment.md).")] = None,
+    live: Annotated[bool, typer.Option("--live", help=LIVE_HELP)] = False,
 ) -> None:
     """The server alone: store and register submaps as they arrive, merge when every agent is done.
     Signed messages: set transport.hmac_secret_file or COKO_HMAC_SECRET (docs/deployment.md).
@@ -164,7 +175,7 @@ def server(
     """
     from cokoslam.server.node import run_server
 
-    cfg = _load(config, None, set_)
+    cfg = _load(config, None, set_, live=live)
     summary = run_server(cfg, listen, out, resume=resume, expect=expect, run_id=run_id, progress=not quiet, zenoh_config=zenoh_config)
     typer.echo(f"merged agents {summary['merged_agents']}, unmerged {summary['unmerged_agents']}, "
                f"loops {summary['loops_accepted']}/{summary['loops_proposed']}; map: {out / 'map.ply'}")

@@ -272,6 +272,28 @@ class RasterConfig(Section):
     eps2d: float = Field(0.3, ge=0, description="screen-space low-pass (pixels^2)")
 
 
+class LiveConfig(Section):
+    """The live view in Rerun (cokoslam.live; needs the [live] extra). Off, nothing imports rerun."""
+
+    enabled: bool = Field(False, description="log the run to Rerun: the merged map, trajectories, loops, keyframe thumbnails")
+    recording: str = Field("live.rrd", description="file name of each process's recording: RUN/<name> (server), RUN/agent_<i>/<name>; "
+                                                  "replay with `rerun RUN/live.rrd RUN/agent_*/live.rrd`")
+    viewer: Literal["none", "spawn", "web"] = Field(
+        "none", description="also stream to a viewer: none = the files only; spawn = start the native Rerun viewer (needs a display); "
+                            "web = start `rerun --serve-web`, a web viewer at http://127.0.0.1:<web_port>")
+    port: int = Field(9876, ge=1, le=65535, description="the viewer's gRPC port (Rerun's default), on this machine")
+    web_port: int = Field(9090, ge=1, le=65535, description="viewer = web: the port of the web viewer")
+    map_points: int = Field(50_000, ge=1, description="world/map draws at most this many Gaussians of the merged map (a fixed random subset)")
+    thumbnail_width: int = Field(80, ge=8, description="keyframe thumbnails are this many pixels wide (aspect kept)")
+
+    @field_validator("recording")
+    @classmethod
+    def _plain_rrd_name(cls, v: str) -> str:
+        if "/" in v or "\\" in v or not v.endswith(".rrd") or v == ".rrd":
+            raise ValueError(f"live.recording must be a file name ending in .rrd (it goes into the run folder), got {v!r}")
+        return v
+
+
 class CokoConfig(Section):
     """The whole resolved configuration of a run."""
 
@@ -290,6 +312,7 @@ class CokoConfig(Section):
     merge: MergeConfig = Field(default_factory=MergeConfig)
     transport: TransportConfig = Field(default_factory=TransportConfig)
     raster: RasterConfig = Field(default_factory=RasterConfig)
+    live: LiveConfig = Field(default_factory=LiveConfig)
 
     @field_validator("agents")
     @classmethod

@@ -193,6 +193,7 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
     """Serve until every agent is done; returns the server summary (also in out_dir/server.json).
     `ack_link`: a LinkModel injecting faults into acks and pose corrections (tests).
     Over 80 lines: the node's whole lifetime (resume, receive loop, finish, delivery) reads in order here."""
+    from cokoslam.server.live_view import server_live_view
     from cokoslam.server.pipeline import ServerPipeline
     from cokoslam.server.store import SubmapStore
     from cokoslam.transport.server_link import ServerLink
@@ -208,6 +209,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
     store = SubmapStore(out_dir / "store", limits=limits, secret=secret)
     lines = LineReporter() if progress and not is_terminal(sys.stderr) else None
     pipeline = ServerPipeline.from_config(cfg, out_dir, progress=progress and lines is None)
+    # The live view (None when live.enabled is false); the agents' recordings carry the same id, the run id.
+    pipeline.live = server_live_view(cfg, out_dir, run_id or out_dir.resolve().name)
     t0 = time.monotonic()
     state = ServerState()
     status_path = out_dir / "server_status.json"
@@ -284,6 +287,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         if lines is not None:
             lines.report("server", server_line(state.as_dict()), final=True)
         summary = pipeline.finish()
+        if pipeline.live is not None:
+            pipeline.live.close()
         corrections = [dataclasses.replace(pipeline.pose_corrections(a), version=POSES_VERSION) for a in sorted(state.done)]
         state.stage = "sending pose corrections"
         poses = deliver_pose_corrections(link, handler, corrections, timeout_s=cfg.transport.done_timeout_s,

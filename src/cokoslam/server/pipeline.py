@@ -41,6 +41,7 @@ from cokoslam.gaussians.ply import write_ply
 from cokoslam.geometry.trajectory_io import write_tum
 from cokoslam.rasterizer import RasterSettings, resolve_device
 from cokoslam.server.clouds import submap_colored_cloud, voxel_downsample
+from cokoslam.server.live_view import ServerLiveView
 from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
 from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
 from cokoslam.server.pose_graph import LoopEdge, PoseGraph, PoseGraphResult
@@ -195,6 +196,7 @@ class ServerPipeline:
         self._result: PoseGraphResult | None = None
         self._dirty = True
         self._lock = threading.RLock()
+        self.live: ServerLiveView | None = None  # the live view's observer (server/live_view.py), None when it is off
 
     @classmethod
     def from_config(cls, cfg, out_dir: Path, render_cfg: RasterSettings | None = None, progress: bool = True, **overrides) -> "ServerPipeline":
@@ -266,6 +268,8 @@ class ServerPipeline:
             self.loops.extend(records)
             if any(r.accepted for r in records):
                 self.solve()
+            if self.live is not None:
+                self.live.submap_added(self)
             return records
 
     def _register(self, source: NodeId, target: NodeId, score: float) -> LoopRecord:
@@ -318,6 +322,25 @@ class ServerPipeline:
                      res.merged_agents, res.unmerged_agents, f", down-weighted loops {low}" if low else "")
             return res
 
+    def latest_corrections(self) -> dict[NodeId, np.ndarray]:
+        """C of every submap the latest solve put in the merged frame, without solving again (the live
+        view): a submap that arrived since takes the correction of its agent's previous submap (its
+        odometry); before any solve the reference agent's submaps are in the merged frame as they are."""
+        from cokoslam.server.merge import submap_correction
+
+        with self._lock:
+            solved = {} if self._result is None else self._result.poses
+            out: dict[NodeId, np.ndarray] = {}
+            latest: dict[int, np.ndarray] = {}  # agent -> the correction of its latest submap so far
+            if self._result is None and self.reference_agent is not None:
+                latest[self.reference_agent] = np.eye(4)
+            for node in sorted(self.submaps):
+                if node in solved:
+                    latest[node[0]] = submap_correction(solved[node], self.submaps[node].anchor_pose)
+                if node[0] in latest:
+                    out[node] = latest[node[0]]
+            return out
+
     def corrections(self) -> dict[NodeId, np.ndarray]:
         """C = T_merged_anchor @ inv(T_agent_anchor) of every merged submap."""
         from cokoslam.server.merge import submap_correction
@@ -365,6 +388,8 @@ class ServerPipeline:
             self.timing["refine"] = time.perf_counter() - t0
             r = refined.gaussians
             write_ply(self.out_dir / "map.ply", r["means"], r["quats"], r["log_scales"], r["opacity_logits"], r["f_dc"])
+            if self.live is not None:
+                self.live.finished(self, r, merged.corrections)
 
             traj_dir = self.out_dir / "trajectories"
             traj_dir.mkdir(exist_ok=True)
