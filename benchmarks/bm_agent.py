@@ -9,6 +9,11 @@ Usage:
     .venv/bin/python benchmarks/bm_agent.py                 # 120 frames of agent 0
     .venv/bin/python benchmarks/bm_agent.py --frames 300 --json
     .venv/bin/python benchmarks/bm_agent.py --variants new  # only the current default
+    .venv/bin/python benchmarks/bm_agent.py --variants overlap,new  # mapping thread vs sequential
+
+With `overlap` the agent maps on a second thread (agent.overlap_mapping), so with `--threads 1`
+it uses two cores; its stage seconds overlap in time, and `waiting_for_mapping` is the time
+tracking waited for the map. frames/s is wall time.
 """
 
 from __future__ import annotations
@@ -36,6 +41,8 @@ PREVIOUS_DEFAULT = [
 
 VARIANTS = {
     "new": ("CPU default (synthetic)", []),
+    # Mapping on a thread beside tracking: a second core when --threads 1 (one per thread).
+    "overlap": ("CPU default, mapping thread beside tracking", ["agent.overlap_mapping=true"]),
     "previous": ("previous CPU default (160x120, Adam tracking)", PREVIOUS_DEFAULT),
 }
 

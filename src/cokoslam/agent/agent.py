@@ -4,12 +4,21 @@ Per frame: descriptor (cached) -> pose (odometry + photometric refinement agains
 submap; the first frame is the origin) -> keyframe decision -> on a new submap, finalise the old
 one and hand its message to `emit` -> map the keyframe. `finish()` finalises the last submap.
 Nothing here reads ground truth.
+
+With `overlap_mapping` the mapping jobs (map a keyframe, finalise a submap) run in order on a
+thread beside tracking (`MappingThread`), as MonoGS and Photo-SLAM overlap them. Frames after
+keyframe k are then tracked against a copy of the submap as it was after keyframe k-1 was mapped
+(after keyframe k when there is no earlier one), so tracking waits only when the mapping falls a
+whole keyframe behind, and the results do not depend on timing. A new submap's first frames are
+tracked against the previous submap's copy, which lies in the same agent frame. Without it
+(the default) every keyframe is mapped before the next frame is tracked.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -20,6 +29,7 @@ import torch
 
 from cokoslam.agent.keyframer import Keyframer
 from cokoslam.agent.mapper import CompactionParams, Keyframe, Mapper, MapperParams
+from cokoslam.agent.mapping_thread import MappingThread
 from cokoslam.agent.odometry import RGBDOdometry
 from cokoslam.agent.submap import Submap, finalize_submap
 from cokoslam.agent.tracker import Tracker, TrackerParams
@@ -43,6 +53,19 @@ class FrameRecord:
     init_source: str
     distance_to_keyframes: float
     distance_to_anchor: float
+
+
+@dataclass
+class AgentState:
+    """What a checkpoint records at a submap boundary (the fields `checkpoint_from_agent` reads),
+    captured when the boundary is reached: with overlapped mapping the old submap is finished
+    later, while the agent has moved on."""
+
+    run_id: str
+    agent_id: int
+    records: list[FrameRecord]
+    poses: list[np.ndarray]
+    n_submaps: int
 
 
 @dataclass
@@ -74,6 +97,7 @@ class Agent:
         needs_every_descriptor: bool,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str = "cpu",
+        overlap_mapping: bool = False,
     ) -> None:
         self.agent_id = agent_id
         self.run_id = run_id
@@ -96,8 +120,15 @@ class Agent:
         self._prev_frame: RGBDFrame | None = None
         # Checkpoint hooks (`cokoslam.agent.checkpoint`): called after each finished submap is emitted,
         # and the saved anchor pose that `resume_at` makes the next processed frame use.
-        self.on_submap_finished: Callable[[Agent], None] | None = None
+        self.on_submap_finished: Callable[[Agent | AgentState], None] | None = None
         self._resume_pose: np.ndarray | None = None
+        # Overlapped mapping: the thread, the copies of the submap after each mapped keyframe (by
+        # frame index) and (ticket, frame index) of the copy the next frames are tracked against.
+        self._mapping = MappingThread(f"agent{agent_id}-mapping") if overlap_mapping else None
+        self._mapped_copies: dict[int, GaussianModel] = {}
+        self._copies_lock = threading.Lock()  # the mapping thread adds copies, the tracking thread drops them
+        self._tracking_copy: tuple[int, int] | None = None
+        self._last_mapped: tuple[int, int] | None = None
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -114,17 +145,21 @@ class Agent:
         elif self._prev_frame is None:
             T_wc = np.eye(4)
         else:
-            res = self._timed("tracking", self.tracker.track, self.submap.model, self.poses, self._prev_frame, frame)
+            res = self._timed("tracking", self.tracker.track, self._model_for_tracking(), self.poses, self._prev_frame, frame)
             T_wc, init_source = res.T_wc, res.init_source
         self.poses.append(T_wc)
         decision = self.keyframer.decide(frame.index, feature)
         if decision.decision != "skip" and feature is None:
             feature = self._timed("descriptor", self.descriptor, frame.rgb, key=key)
+        finished: Submap | None = None  # overlapped: the submap to finish once the new one is started
         if decision.decision == "new_submap":
-            if self.submap is not None:
-                self._timed("finalize", self._finalize, T_wc, frame.depth)
+            if self.submap is not None and self._mapping is None:
+                self._timed("finalize", self._finalize, self.submap, T_wc, frame.depth)
                 if self.on_submap_finished is not None:
                     self.on_submap_finished(self)
+            elif self.submap is not None:
+                finished = self.submap
+                state = AgentState(self.run_id, self.agent_id, list(self.records), list(self.poses), self.n_submaps)
             self.submap = Submap(self.n_submaps, GaussianModel(dtype=self.dtype, device=self.device))
             self.n_submaps += 1
         if decision.decision != "skip":
@@ -135,23 +170,64 @@ class Agent:
                 T_wc,
                 feature,
             )
-            self.submap.keyframes.append(kf)
-            self._timed("mapping", self.mapper.map, self.submap.model, self.submap.keyframes, decision.decision == "new_submap")
+            if self._mapping is None:
+                self.submap.keyframes.append(kf)
+                self._timed("mapping", self.mapper.map, self.submap.model, self.submap.keyframes, decision.decision == "new_submap")
+            else:
+                self._submit_mapping(self.submap, kf, decision.decision == "new_submap")
+        if finished is not None:  # overlapped: the old submap is finished after the new one's first keyframe is mapped
+            self._submit_finalize(finished, T_wc, frame.depth, state)
         self.keyframer.accept(frame.index, feature, decision.decision)
         self._prev_frame = frame
         record = FrameRecord(frame.index, T_wc, decision.decision, self.submap.submap_id, init_source, decision.distance_to_keyframes, decision.distance_to_anchor)
         self.records.append(record)
         return record
 
-    def _finalize(self, next_anchor_pose: np.ndarray | None, next_anchor_depth: np.ndarray | None = None) -> None:
-        before = len(self.submap.model)
-        stats = self.mapper.compact_submap(self.submap.model, self.submap.keyframes)
+    def _finalize(self, submap: Submap, next_anchor_pose: np.ndarray | None, next_anchor_depth: np.ndarray | None = None) -> None:
+        before = len(submap.model)
+        stats = self.mapper.compact_submap(submap.model, submap.keyframes)
         if stats.iterations:
             log.info("agent %d submap %d: compaction kept %d of %d Gaussians (%d steps over %d keyframes)", self.agent_id,
-                     self.submap.submap_id, stats.gaussians, before, stats.iterations, len(self.submap.keyframes))
-        msg = finalize_submap(self.submap, self.mode, self.run_id, self.agent_id, self.intr, self.render_cfg, next_anchor_pose,
+                     submap.submap_id, stats.gaussians, before, stats.iterations, len(submap.keyframes))
+        msg = finalize_submap(submap, self.mode, self.run_id, self.agent_id, self.intr, self.render_cfg, next_anchor_pose,
                                next_anchor_depth)
         self.emit(msg)
+
+    # ----- overlapped mapping -----------------------------------------------------------------
+    def _model_for_tracking(self) -> GaussianModel:
+        """The submap itself, or (overlapped) the copy made after the keyframe before the last one."""
+        if self._mapping is None:
+            return self.submap.model
+        ticket, frame_index = self._tracking_copy
+        t0 = time.perf_counter()
+        self._mapping.wait(ticket)
+        self.timer.add("waiting_for_mapping", time.perf_counter() - t0)
+        with self._copies_lock:
+            return self._mapped_copies[frame_index]
+
+    def _submit_mapping(self, submap: Submap, kf: Keyframe, new_submap: bool) -> None:
+        def job() -> None:
+            submap.keyframes.append(kf)
+            self._timed("mapping", self.mapper.map, submap.model, submap.keyframes, new_submap)
+            copy = GaussianModel.from_raw(submap.model.params)  # cloned
+            with self._copies_lock:
+                self._mapped_copies[kf.frame_index] = copy
+
+        ticket = self._mapping.submit(job)
+        self._tracking_copy = self._last_mapped if self._last_mapped is not None else (ticket, kf.frame_index)
+        self._last_mapped = (ticket, kf.frame_index)
+        with self._copies_lock:  # drop the copies no frame will be tracked against
+            for index in [i for i in self._mapped_copies if i < self._tracking_copy[1]]:
+                del self._mapped_copies[index]
+
+    def _submit_finalize(self, submap: Submap, next_anchor_pose: np.ndarray | None, next_anchor_depth: np.ndarray | None,
+                         state: AgentState | None) -> None:
+        def job() -> None:
+            self._timed("finalize", self._finalize, submap, next_anchor_pose, next_anchor_depth)
+            if state is not None and self.on_submap_finished is not None:
+                self.on_submap_finished(state)
+
+        self._mapping.submit(job)
 
     def resume_at(self, poses: list[np.ndarray], records: list[FrameRecord], next_submap_id: int, anchor_pose: np.ndarray) -> None:
         """Continue a killed run from a checkpoint: the frames before the checkpointed one are
@@ -165,9 +241,14 @@ class Agent:
         self._resume_pose = np.asarray(anchor_pose, dtype=np.float64)
 
     def finish(self) -> None:
-        """Finalise and emit the last submap."""
-        if self.submap is not None and self.submap.keyframes:
-            self._timed("finalize", self._finalize, None)
+        """Finalise and emit the last submap (overlapped: after every queued job, then the thread stops)."""
+        if self._mapping is not None:
+            if self.submap is not None:  # an overlapped submap always has its first keyframe queued
+                self._submit_finalize(self.submap, None, None, None)
+            self._mapping.close()
+            self._mapped_copies.clear()
+        elif self.submap is not None and self.submap.keyframes:
+            self._timed("finalize", self._finalize, self.submap, None)
 
 
 def tracker_params(cfg: CokoConfig) -> TrackerParams:
@@ -217,4 +298,4 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     if descriptor is None:
         descriptor = build_descriptor(k.descriptor)
     return Agent(agent_id, run_id, intrinsics, tracker, mapper, keyframer, descriptor, cfg.agent.transmission, rcfg, emit,
-                 needs_every_descriptor=(k.mode == "feature"), device=device)
+                 needs_every_descriptor=(k.mode == "feature"), device=device, overlap_mapping=cfg.agent.overlap_mapping)

@@ -75,6 +75,9 @@ class AgentConfig(Section):
     )
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="where tracking and mapping run: auto = CUDA when a GPU and gsplat are there, else CPU; cuda fails without them")
+    overlap_mapping: bool = Field(
+        False, description="map keyframes on a thread beside tracking (uses one more core); frames are then tracked against the submap "
+        "as it was one keyframe earlier. Off: each keyframe is mapped before the next frame is tracked (the sequential, reference order)")
 
 
 class TrackingConfig(Section):
