@@ -8,9 +8,12 @@
 #   protocol"); 20/10/5 odometry iterations lost agent 1 of a stride-3 run (ATE 12.4 cm vs 1.0);
 # - mapping: 15 instead of 50 iterations per keyframe and 150 instead of 1000 for a new submap,
 #   each step rendering the current keyframe and 1 random other instead of all of the submap's
-#   keyframes; seeding 16000 + 1600 pixels instead of 60000 + 5000 (the same fraction of the image
-#   as the reference's at 1200x680). On one core a mapping step at 320x240 costs ~50-70 ms, so the
-#   reference's budget would run at ~0.1 frames/s;
+#   keyframes; seeding 16000 + 1600 pixels of a new submap's first keyframe instead of 60000 + 5000:
+#   21 % of a 320x240 image where the reference seeds 7.4 % of Replica's 1200x680 (measured,
+#   benchmarks/bm_agent.py, 120 frames: the reference's fraction, 5650 + 470, sends 48.5k instead
+#   of 61.9k Gaussians for 0.9 dB less keyframe PSNR, 31.95 vs 32.86 dB, so the denser seeding stays).
+#   On one core a mapping step at 320x240 costs ~50-70 ms, so the reference's budget would run at
+#   ~0.1 frames/s;
 # - compaction: once per finished submap, 150 steps (compaction section's defaults otherwise).
 # Measured: benchmarks/bm_agent.py (BENCHMARKS.md).
 name: synthetic
