@@ -286,7 +286,7 @@ class LiveConfig(Section):
                             "web = start `rerun --serve-web`, a web viewer at http://127.0.0.1:<web_port>")
     port: int = Field(9876, ge=1, le=65535, description="the viewer's gRPC port (Rerun's default), on this machine")
     web_port: int = Field(9090, ge=1, le=65535, description="viewer = web: the port of the web viewer")
-    map_points: int = Field(50_000, ge=1, description="world/map draws at most this many Gaussians of the merged map (a fixed random subset)")
+    map_points: int = Field(50_000, ge=1, description="world/map draws at most this many Gaussians of the merged map (a random subset when it has more)")
     thumbnail_width: int = Field(80, ge=8, description="keyframe thumbnails are this many pixels wide (aspect kept)")
 
     @field_validator("recording")

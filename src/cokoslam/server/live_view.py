@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 SH_C0 = 0.28209479177387814  # as gaussians/model.py: colour = 0.5 + SH_C0 * f_dc (that module imports torch)
-MAP_SAMPLE_SEED = 0  # the same subset of a map at every refresh
+MAP_SAMPLE_SEED = 0  # deterministic: the same map gives the same subset
 
 
 def map_points(means: np.ndarray, f_dc: np.ndarray, log_scales: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
