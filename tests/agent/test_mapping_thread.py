@@ -74,7 +74,7 @@ def _run(tiny_scene, tiny_seq, overlap: bool, descriptor):
     agent.on_submap_finished = lambda a: boundaries.append(
         (checkpoint_from_agent(a, len(tiny_seq)).first_frame, checkpoint_from_agent(a, len(tiny_seq)).next_submap_id))
     tracked_against: list[int] = []  # overlapped: the keyframe whose copy the next frame is tracked against
-    for i in range(min(len(tiny_seq), 30)):
+    for i in range(16):  # three submaps
         agent.process(tiny_seq[i])
         if overlap:
             tracked_against.append(agent._tracking_copy[1])
@@ -100,10 +100,10 @@ def test_overlapped_agent_matches_the_sequential_one(tiny_scene, tiny_seq):
             keyframes_so_far.append(record.frame_index)
         assert copy == (keyframes_so_far[-2] if len(keyframes_so_far) > 1 else keyframes_so_far[-1])
     assert "waiting_for_mapping" in ov_agent.timer.seconds
-    # Tracking one keyframe behind the map: not the sequential poses, as accurate (measured on this
-    # scene: 0.9 cm overlapped, 1.4 cm sequential).
+    # Tracking one keyframe behind the map: not the sequential poses, as accurate (measured on these
+    # 16 frames: 0.54 cm overlapped, 0.52 cm sequential).
     seq_ate, ov_ate = (trajectory_ate_cm(a.poses, tiny_seq) for a in (seq_agent, ov_agent))
-    assert ov_ate < 1.5 * seq_ate + 0.5, (ov_ate, seq_ate)
+    assert ov_ate < 2 * seq_ate, (ov_ate, seq_ate)
 
 
 def test_a_failing_mapping_job_stops_the_agent_with_its_error(tiny_scene, tiny_seq):
