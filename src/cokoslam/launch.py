@@ -212,13 +212,14 @@ def run_and_evaluate(cfg: CokoConfig, run_dir: Path, progress: bool = True, time
     return metrics
 
 
-def demo_scene(agents: int, frames: int, progress: bool = True) -> Path:
-    """The demo's synthetic scene, made once and reused from the cache (COKO_CACHE_DIR, ~/.cache/coko-slam)."""
+def demo_scene(agents: int, frames: int, progress: bool = True, seed: int = 0) -> Path:
+    """The demo's synthetic scene (`seed`: room and paths), made once and reused from the cache
+    (COKO_CACHE_DIR, ~/.cache/coko-slam)."""
     from cokoslam.features.weights import cache_dir
     from cokoslam.synth import generate_dataset, matches_manifest
 
-    root = cache_dir() / "scenes" / f"demo-{agents}a-{frames}f-320x240-s0"
-    settings = dict(agents=agents, frames=frames, width=320, height=240, seed=0)
+    root = cache_dir() / "scenes" / f"demo-{agents}a-{frames}f-320x240-s{seed}"
+    settings = dict(agents=agents, frames=frames, width=320, height=240, seed=seed)
     if not matches_manifest(root, depth_noise=False, **settings):
         lines = progress and not is_terminal(sys.stderr)  # the generator's bar only on a terminal
         if lines:
@@ -231,13 +232,13 @@ def demo_scene(agents: int, frames: int, progress: bool = True) -> Path:
 
 
 def run_demo(agents: int = 2, frames: int = 300, out: Path = Path("runs/demo-2a"), overrides: list[str] | None = None,
-             progress: bool = True) -> dict:
+             progress: bool = True, seed: int = 0) -> dict:
     from cokoslam.config import load_config
 
-    scene = demo_scene(agents, frames, progress)
+    scene = demo_scene(agents, frames, progress, seed)
     # The CPU default's protocol as it is (every frame, mapped at 320x240, configs/synthetic.yaml);
-    # `--set key=value` overrides any of it.
-    cfg = load_config("synthetic", [f"dataset.path={scene}", *(overrides or [])])
+    # `--set key=value` overrides any of it. The seed picks the scene and the agents' random streams.
+    cfg = load_config("synthetic", [f"dataset.path={scene}", f"seed={seed}", *(overrides or [])])
     return run_and_evaluate(cfg, out, progress=progress)
 
 

@@ -139,6 +139,7 @@ def demo(
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE (repeatable).")] = None,
     preset: Annotated[Optional[str], typer.Option(help="Apply a named set of overrides before --set (magic: the MAGiC-SLAM-like baseline).")] = None,
     live: Annotated[bool, typer.Option("--live", help=LIVE_HELP)] = False,
+    seed: Annotated[int, typer.Option(min=0, help="Scene seed: another room and other paths (and the agents' random streams).")] = 0,
 ) -> None:
     """The embedded default: make (or reuse) a synthetic multi-agent scene, run a server and one
     process per agent over Zenoh on loopback, merge, evaluate, print the tables, write the report.
@@ -151,8 +152,9 @@ def demo(
 
     from cokoslam.config.presets import preset_overrides
 
-    default_out = Path("runs") / f"demo-{agents}a{'-' + preset if preset else ''}"
-    run_demo(agents=agents, frames=frames, out=out or default_out, overrides=preset_overrides(preset) + _live_overrides(live) + list(set_ or []))
+    default_out = Path("runs") / f"demo-{agents}a{'-' + preset if preset else ''}{f'-s{seed}' if seed else ''}"
+    run_demo(agents=agents, frames=frames, out=out or default_out, overrides=preset_overrides(preset) + _live_overrides(live) + list(set_ or []),
+             seed=seed)
 
 
 @app.command()
