@@ -596,3 +596,32 @@ def test_agent_on_mcap_and_ros1_bags_matches_the_folder_loader(tmp_path, icl_roo
     # Measured 0.231 / 0.249 / 0.248 cm: the agent itself is not bit-reproducible across runs here
     # (the mcap and ros1 runs, on identical frames, differ by up to 0.9 mm in position).
     assert abs(ate["mcap"] - ate["folder"]) < 0.1 and abs(ate["ros1"] - ate["folder"]) < 0.1, ate
+
+
+# --- acceptance: two agents from two bags merge ------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_two_agents_from_a_ros1_and_an_mcap_bag_merge(tmp_path, icl_root):
+    """A folder with a ROS 1 bag (ICL frames 0-15) and a ROS 2 MCAP bag (frames 8-23), 160x120:
+    `coko run icl` on it (a server and two agent processes) merges both agents, and the evaluation's
+    ground truth between them is frame 8's pose relative to frame 0's. BENCHMARKS.md has the
+    full-size run (frames 0-129 and 80-210)."""
+    from cokoslam.config import load_config
+    from cokoslam.launch import run_and_evaluate
+
+    first, second = icl_frames(icl_root, 16), icl_frames(icl_root, 16, first=8)
+    write_bag(tmp_path / "bags" / "agent0.bag", "ros1", first)
+    write_bag(tmp_path / "bags" / "agent1", "mcap", second)
+    cfg = load_config("icl", [f"dataset.path={tmp_path / 'bags'}", "dataset.kind=rosbag", "dataset.rosbag.gt_topic=gt_pose",
+                              "merge.refine_iterations=50"])
+    ds = load_dataset("rosbag", cfg.dataset.path, resize=cfg.dataset.resize, **cfg.dataset.loader_kwargs())
+    np.testing.assert_allclose(ds.relative_gt(0, 1), invert(first.poses[0]) @ second.poses[0], atol=1e-9)  # frame 8 from frame 0
+    metrics = run_and_evaluate(cfg, tmp_path / "run", progress=False, timeout_s=300)
+    merge = metrics["merge"]
+    assert merge["merged_agents"] == [0, 1] and merge["loops_accepted"] >= 1, merge
+    # Measured on these frames (two runs): RPE 0.10 / 0.14 cm and 0.07 deg, own-frame ATE 0.24-0.28 cm;
+    # ~47 s on 2 cores. Registration of one loop jitters by a few mm between runs, hence ~3x on the RPE.
+    rpe = merge["relative_pose_error"]["1"]
+    assert rpe["trans_cm"] < 0.5 and rpe["rot_deg"] < 0.3, rpe
+    assert all(metrics["agents"][a]["ate_rmse_cm"] < 0.6 for a in ("0", "1")), metrics["agents"]
