@@ -6,7 +6,8 @@ The launcher writes the resolved config into the run folder, picks a free loopba
 shows one progress bar per agent from the status files they write (on a terminal; otherwise a line
 per agent and one for the server at most every `cokoslam.progress.LINE_INTERVAL_S` seconds), and
 fails fast with the log's tail when any process fails. The cores are shared out: each process gets
-max(1, cores // agents) OpenMP/torch threads.
+max(1, cores // agents) OpenMP/torch threads, and the server every core for its final merge and
+refinement (the agents are done by then).
 """
 
 from __future__ import annotations
@@ -111,7 +112,8 @@ def launch_run(cfg: CokoConfig, run_dir: Path, agent_ids: list[int], progress: b
     t0 = time.monotonic()
 
     server = _spawn("server", ["server", "--listen", endpoint, "--out", str(run_dir), "--config", str(config_path),
-                               "--expect", str(len(agent_ids)), "--run-id", run_id, "--quiet"], run_dir / "logs" / "server.log", threads)
+                               "--expect", str(len(agent_ids)), "--run-id", run_id, "--quiet",
+                               "--merge-threads", str(os.cpu_count() or 1)], run_dir / "logs" / "server.log", threads)
     time.sleep(0.5)  # the agents retry their connection anyway; this only avoids a noisy first attempt
     agents = [_spawn(f"agent {i}", ["agent", "--connect", endpoint, "--config", str(config_path), "--agent", str(i),
                                     "--out", str(run_dir), "--run-id", run_id, "--quiet"], run_dir / "logs" / f"agent_{i}.log", threads)

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
@@ -96,8 +97,15 @@ def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     out = tmp_path / "server"
     result: dict = {}
-    server = threading.Thread(target=lambda: result.update(summary=run_server(cfg, endpoint, out, expect=2, run_id=RUN, progress=False,
-                                                                                 idle_timeout_s=120)), daemon=True)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)
+
+    def serve() -> None:  # the final merge switches to merge_threads (what `coko run` passes: every core)
+        result.update(summary=run_server(cfg, endpoint, out, expect=2, run_id=RUN, progress=False, idle_timeout_s=120,
+                                         merge_threads=2))
+        result["merge_threads"] = torch.get_num_threads()
+
+    server = threading.Thread(target=serve, daemon=True)
     server.start()
 
     valid = encode(produced[1][0])
@@ -122,7 +130,9 @@ def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path
         server.join(timeout=300)
     finally:
         raw.close()
+        torch.set_num_threads(threads_before)
     assert not server.is_alive(), "the server did not finish"
+    assert result["merge_threads"] == 2
     summary = result["summary"]
     rejected = summary["transport"]["rejected"]
     # One rejection per hostile message, each with its own reason (the unparsable key is dropped

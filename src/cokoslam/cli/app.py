@@ -169,6 +169,7 @@ def server(
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress (else bars on a terminal, a line every 5 s when stderr is not one).")] = False,
     zenoh_config: Annotated[Optional[Path], typer.Option("--zenoh-config", help="Zenoh JSON5 config merged under ours (TLS, auth, access control; docs/deployment.md).")] = None,
     live: Annotated[bool, typer.Option("--live", help=LIVE_HELP)] = False,
+    merge_threads: Annotated[Optional[int], typer.Option(min=1, help="Threads for the final merge and refinement, once every agent is done (default: as started, OMP_NUM_THREADS). `coko run` passes every core: the agents' cores are free by then.")] = None,
 ) -> None:
     """The server alone: store and register submaps as they arrive, merge when every agent is done.
     Signed messages: set transport.hmac_secret_file or COKO_HMAC_SECRET (docs/deployment.md).
@@ -178,7 +179,8 @@ def server(
     from cokoslam.server.node import run_server
 
     cfg = _load(config, None, set_, live=live)
-    summary = run_server(cfg, listen, out, resume=resume, expect=expect, run_id=run_id, progress=not quiet, zenoh_config=zenoh_config)
+    summary = run_server(cfg, listen, out, resume=resume, expect=expect, run_id=run_id, progress=not quiet, zenoh_config=zenoh_config,
+                         merge_threads=merge_threads)
     typer.echo(f"merged agents {summary['merged_agents']}, unmerged {summary['unmerged_agents']}, "
                f"loops {summary['loops_accepted']}/{summary['loops_proposed']}; map: {out / 'map.ply'}")
 

@@ -189,8 +189,11 @@ def final_server_line(summary: dict, seconds: float) -> str:
 
 def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False, expect: int | None = None,
                run_id: str | None = None, progress: bool = True, idle_timeout_s: float | None = None,
-               zenoh_config: Path | None = None, ack_link=None) -> dict:
+               zenoh_config: Path | None = None, ack_link=None, merge_threads: int | None = None) -> dict:
     """Serve until every agent is done; returns the server summary (also in out_dir/server.json).
+    `merge_threads`: torch/OpenMP threads for the final solve, merge and refinement (default: as
+    started). A launcher that split the cores between the agents and the server passes all of them:
+    the agents are done then, and the refinement is the run's last long step.
     `ack_link`: a LinkModel injecting faults into acks and pose corrections (tests).
     Over 80 lines: the node's whole lifetime (resume, receive loop, finish, delivery) reads in order here."""
     from cokoslam.server.live_view import server_live_view
@@ -286,6 +289,11 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
         if lines is not None:
             lines.report("server", server_line(state.as_dict()), final=True)
+        if merge_threads is not None and merge_threads > 0:
+            import torch
+
+            log.info("final merge on %d threads (was %d)", merge_threads, torch.get_num_threads())
+            torch.set_num_threads(merge_threads)  # torch's and the native kernels' OpenMP threads
         summary = pipeline.finish()
         if pipeline.live is not None:
             pipeline.live.close()
