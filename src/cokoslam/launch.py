@@ -214,13 +214,19 @@ def run_and_evaluate(cfg: CokoConfig, run_dir: Path, progress: bool = True, time
     return metrics
 
 
+def demo_scene_path(agents: int, frames: int, seed: int = 0) -> Path:
+    """Where the demo's scene for these settings is cached (made or not)."""
+    from cokoslam.features.weights import cache_dir
+
+    return cache_dir() / "scenes" / f"demo-{agents}a-{frames}f-320x240-s{seed}"
+
+
 def demo_scene(agents: int, frames: int, progress: bool = True, seed: int = 0) -> Path:
     """The demo's synthetic scene (`seed`: room and paths), made once and reused from the cache
     (COKO_CACHE_DIR, ~/.cache/coko-slam)."""
-    from cokoslam.features.weights import cache_dir
     from cokoslam.synth import generate_dataset, matches_manifest
 
-    root = cache_dir() / "scenes" / f"demo-{agents}a-{frames}f-320x240-s{seed}"
+    root = demo_scene_path(agents, frames, seed)
     settings = dict(agents=agents, frames=frames, width=320, height=240, seed=seed)
     if not matches_manifest(root, depth_noise=False, **settings):
         lines = progress and not is_terminal(sys.stderr)  # the generator's bar only on a terminal
@@ -326,3 +332,26 @@ def run_ablation(cfg_source: str, overrides: list[str], out: Path, modes: tuple[
     write_atomic(out / "ablation.md", format_ablation(records).encode())
     print(format_ablation(records))
     return records
+
+
+def run_ablation_over_scenes(cfg_source: str, overrides: list[str], out: Path, scenes: list[tuple[str, Path, int | None]],
+                             modes: tuple[str, ...] = MODES, report_only: bool = False, progress: bool = True,
+                             cells: list[str] | None = None) -> list[dict]:
+    """The ablation on several scenes (name, dataset folder, config seed or None), each in OUT/<name>/
+    as `run_ablation` makes it, then the mean and spread per cell in OUT/ablation_seeds.{json,md}."""
+    from cokoslam.evaluation.ablation import format_seed_summary, seed_summary
+
+    names = [name for name, _, _ in scenes]
+    if len(set(names)) != len(names):
+        raise ValueError(f"ablation: two scenes share a folder name ({names}); each scene's cells go to OUT/<name>/")
+    by_scene = {}
+    for i, (name, path, seed) in enumerate(scenes):
+        print(f"=== scene {i + 1}/{len(scenes)}: {name} ({path})")
+        extra = [f"dataset.path={path}"] + ([] if seed is None else [f"seed={seed}"])
+        by_scene[name] = run_ablation(cfg_source, [*overrides, *extra], out / name, modes=modes, report_only=report_only,
+                                      progress=progress, cells=cells)
+    summary = seed_summary(by_scene)
+    write_atomic(out / "ablation_seeds.json", json.dumps({"scenes": names, "cells": summary}, indent=1).encode())
+    write_atomic(out / "ablation_seeds.md", format_seed_summary(summary, names).encode())
+    print(format_seed_summary(summary, names))
+    return summary

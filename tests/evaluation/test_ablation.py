@@ -87,3 +87,37 @@ def test_cells_are_selected_by_name_in_the_given_order():
     assert select_cells(grid(), None) == grid()
     with pytest.raises(ValueError, match="unknown ablation cell"):
         select_cells(grid(), ["rd-K"])
+
+
+def test_ablation_over_scenes_reports_mean_and_spread_per_cell(tmp_path):
+    from cokoslam.launch import run_ablation_over_scenes
+
+    # Two scenes (seeds), the MAGiC-like cell and the default in each; the default merges in one only.
+    saved = {
+        "seed0": {Cell("pcd", False, False): _metrics({"0": 4_000_000, "1": 6_000_000}, {"0": 30, "1": 30}, [0, 1], 34.0,
+                                                      magic={"0": 20_000_000, "1": 30_000_000}),
+                  Cell("rd", True, True): _metrics({"0": 300_000, "1": 200_000}, {"0": 20, "1": 15}, [0, 1], 32.0,
+                                                   {"1": {"trans_cm": 3.0, "rot_deg": 0.4}}, held_out=27.0)},
+        "seed1": {Cell("pcd", False, False): _metrics({"0": 2_000_000, "1": 3_000_000}, {"0": 30, "1": 30}, [0, 1], 33.0,
+                                                      magic={"0": 10_000_000, "1": 15_000_000}),
+                  Cell("rd", True, True): _metrics({"0": 400_000, "1": 100_000}, {"0": 25, "1": 10}, [0], 30.0, held_out=25.0)},
+    }
+    for scene, cells in saved.items():
+        for cell, m in cells.items():
+            (tmp_path / scene / cell.name).mkdir(parents=True)
+            (tmp_path / scene / cell.name / "metrics.json").write_text(json.dumps(m))
+    scenes = [(name, tmp_path / "unused", None) for name in saved]
+    summary = run_ablation_over_scenes("synthetic", [], tmp_path, scenes, report_only=True, progress=False)
+    assert [s["run"] for s in summary] == ["pcd-noK-noC", "rd-K-C"]  # grid order
+    rd = summary[1]
+    assert rd["scenes"] == ["seed0", "seed1"] and rd["merged"] == 1
+    # Per scene 0.5 / 10 MB = 5 % and 0.5 / 5 MB = 10 %: mean 7.5 %, sample std 3.54 %.
+    assert rd["vs_pcd"]["mean"] == pytest.approx(0.075) and rd["vs_pcd"]["std"] == pytest.approx(0.0353553, rel=1e-5)
+    assert rd["vs_magic"]["mean"] == pytest.approx((0.5 / 50 + 0.5 / 25) / 2)
+    assert rd["psnr"] == {"mean": 31.0, "std": pytest.approx(2**0.5), "n": 2}
+    assert rd["rpe_max_cm"] == {"mean": 3.0, "std": 0.0, "n": 1}  # over the merged scene only
+    table = (tmp_path / "ablation_seeds.md").read_text()
+    assert "| rd | on | on | 2 | 0.50 ± 0.00 | 7.5 ± 3.5 % | 1.5 ± 0.7 % | 35.0 ± 0.0 | 31.00 ± 1.41 | 26.00 ± 1.41 | 1 of 2 | 3.00 ± 0.00 (1) |" in table
+    assert (tmp_path / "seed0" / "ablation.md").is_file() and json.loads((tmp_path / "ablation_seeds.json").read_text())["scenes"] == ["seed0", "seed1"]
+    with pytest.raises(ValueError, match="share a folder name"):
+        run_ablation_over_scenes("synthetic", [], tmp_path, [("a", tmp_path, None), ("a", tmp_path, 1)], report_only=True, progress=False)

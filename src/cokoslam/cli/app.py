@@ -219,23 +219,44 @@ def agent(
 @app.command()
 def ablation(
     config: Annotated[str, typer.Argument(help="Shipped config name (e.g. synthetic) or YAML path.")],
-    dataset: Annotated[Path, typer.Option(help="Dataset folder.")],
     out: Annotated[Path, typer.Option(help="Folder for the cells' runs, ablation.json and ablation.md.")],
+    dataset: Annotated[Optional[list[Path]], typer.Option(help="Dataset folder; repeat it for several scenes (mean and spread over them).")] = None,
+    seeds: Annotated[Optional[str], typer.Option(help="Instead of --dataset: the demo's synthetic scene for each of these seeds, comma-separated (e.g. 0,1,2; made once and cached), each run with that config seed.")] = None,
+    agents: Annotated[int, typer.Option(min=1, help="With --seeds: agents of each scene.")] = 2,
+    frames: Annotated[int, typer.Option(min=10, help="With --seeds: frames per agent.")] = 300,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override KEY=VALUE for every cell (repeatable).")] = None,
     modes: Annotated[str, typer.Option(help="Transmission modes, comma-separated.")] = "pcd,rd,cd",
     report_only: Annotated[bool, typer.Option("--report-only", help="Only re-make the tables from the cells already run.")] = False,
     cells: Annotated[Optional[str], typer.Option(help="Run only these cells, in this order (e.g. pcd-noK-noC,rd-K-C); the table shows every cell with results.")] = None,
 ) -> None:
     """The paper's ablation grid {pcd, rd, cd} x keyframing x compaction: one whole run per cell
-    (cells already run are read back), then one table of MB per agent with PSNR per cell.
+    (cells already run are read back), then one table of MB per agent with PSNR per cell. With
+    several scenes (--dataset repeated, or --seeds), each scene's grid goes to OUT/<scene>/ and
+    OUT/ablation_seeds.md has the mean and spread per cell.
 
     Example: coko ablation synthetic --dataset out/demo_scene --out runs/ablation --set dataset.stride=2
+    Example: coko ablation synthetic --seeds 0,1,2 --cells pcd-noK-noC,rd-K-C --out runs/ablation-seeds
     """
-    from cokoslam.launch import run_ablation
+    from cokoslam.launch import demo_scene, demo_scene_path, run_ablation, run_ablation_over_scenes
 
-    overrides = list(set_ or []) + [f"dataset.path={dataset}"]
-    run_ablation(config, overrides, out, modes=tuple(m.strip() for m in modes.split(",") if m.strip()), report_only=report_only,
-                 cells=[c.strip() for c in cells.split(",") if c.strip()] if cells else None)
+    if bool(dataset) == bool(seeds):
+        raise typer.BadParameter("give --dataset (one or more) or --seeds, not both and not neither")
+    mode_list = tuple(m.strip() for m in modes.split(",") if m.strip())
+    cell_list = [c.strip() for c in cells.split(",") if c.strip()] if cells else None
+    if dataset and len(dataset) == 1:
+        run_ablation(config, list(set_ or []) + [f"dataset.path={dataset[0]}"], out, modes=mode_list, report_only=report_only,
+                     cells=cell_list)
+        return
+    if seeds:
+        try:
+            seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+        except ValueError:
+            raise typer.BadParameter(f"--seeds {seeds!r}: not a comma-separated list of integers") from None
+        make = demo_scene_path if report_only else demo_scene  # --report-only reads results back, it makes no scene
+        scenes = [(f"seed{s}", make(agents, frames, seed=s), s) for s in seed_list]
+    else:
+        scenes = [(d.name, d, None) for d in dataset]
+    run_ablation_over_scenes(config, list(set_ or []), out, scenes, modes=mode_list, report_only=report_only, cells=cell_list)
 
 
 @app.command("eval")

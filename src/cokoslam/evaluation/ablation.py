@@ -144,3 +144,78 @@ def format_ablation(records: list[dict]) -> str:
               "every-5th no-compaction cell. PSNR: the merged map at the keyframes "
               "(training views); PSNR held out: at the dataset's held-out test views, ground-truth poses (\"-\": none). merged: every agent in one map; in brackets the worst relative-pose error against ground truth (\"wrongly\" beyond 5 cm or 2 degrees). Each cell's run folder holds its full report.md."]
     return "\n".join(lines) + "\n"
+
+
+# --- several scenes (seeds) ----------------------------------------------------------------------
+
+
+def _mean_std(values: list[float]) -> tuple[float, float] | None:
+    if not values:
+        return None
+    mean = sum(values) / len(values)
+    var = sum((v - mean) ** 2 for v in values) / (len(values) - 1) if len(values) > 1 else 0.0
+    return mean, var**0.5
+
+
+def seed_summary(records_by_scene: dict[str, list[dict]]) -> list[dict]:
+    """Per cell, the mean and sample standard deviation over scenes (seeds) of its figures. Ratios are
+    taken per scene against that scene's pcd -K -C cell, then averaged. A cell missing from a scene
+    is left out of that scene's figures (`scenes` says which ones it has)."""
+    by_cell: dict[str, list[tuple[str, dict, dict | None]]] = {}
+    for scene, records in records_by_scene.items():
+        base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
+        for r in records:
+            by_cell.setdefault(r["run"], []).append((scene, r, base))
+    order = [c.name for c in grid()]
+    summary = []
+    for name in sorted(by_cell, key=lambda n: order.index(n) if n in order else len(order)):
+        rows = by_cell[name]
+        first = rows[0][1]
+        figures: dict[str, list[float]] = {k: [] for k in ("mb_total", "vs_pcd", "vs_magic", "keyframes", "psnr", "psnr_held_out", "rpe_max_cm")}
+        for _, r, base in rows:
+            figures["mb_total"].append(_total_mb(r))
+            if base is not None and _total_mb(base) > 0:
+                figures["vs_pcd"].append(_total_mb(r) / _total_mb(base))
+            if _magic_mb(base):
+                figures["vs_magic"].append(_total_mb(r) / _magic_mb(base))
+            figures["keyframes"].append(float(sum(r["keyframes_per_agent"].values())))
+            for key in ("psnr", "psnr_held_out"):
+                if r.get(key) is not None:
+                    figures[key].append(float(r[key]))
+            if r.get("merged") and r.get("rpe_max"):
+                figures["rpe_max_cm"].append(float(r["rpe_max"]["trans_cm"]))
+        summary.append({"run": name, "mode": first["mode"], "keyframing": first["keyframing"], "compaction": first["compaction"],
+                        "scenes": [s for s, _, _ in rows], "merged": sum(bool(r["merged"]) for _, r, _ in rows),
+                        **{k: None if (ms := _mean_std(v)) is None else {"mean": ms[0], "std": ms[1], "n": len(v)}
+                           for k, v in figures.items()}})
+    return summary
+
+
+def format_seed_summary(summary: list[dict], scenes: list[str]) -> str:
+    """The ablation over several scenes: mean ± sample standard deviation per cell."""
+    if not summary:
+        return "# Ablation over seeds\n\n(no cells have results yet)\n"
+
+    def cell(entry: dict | None, fmt: str, scale: float = 1.0) -> str:
+        if entry is None:
+            return "-"
+        text = f"{entry['mean'] * scale:{fmt}} ± {entry['std'] * scale:{fmt}}"
+        return text if entry["n"] == len(scenes) else f"{text} ({entry['n']})"
+
+    head = ["mode", "keyframing", "compaction", "scenes", "MB total", "vs pcd -K -C", "vs MAGiC's code -K -C", "keyframes",
+            "PSNR [dB]", "PSNR held out [dB]", "merged", "worst RPE [cm]"]
+    lines = [f"# Ablation over {len(scenes)} scenes (seeds): mean ± sample standard deviation", "",
+             "Scenes: " + ", ".join(scenes) + ".", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in summary:
+        row = [s["mode"], "on" if s["keyframing"] else "off (every 5th)", "on" if s["compaction"] else "off", str(len(s["scenes"])),
+               cell(s["mb_total"], ".2f"), cell(s["vs_pcd"], ".1f", 100) + (" %" if s["vs_pcd"] else ""),
+               cell(s["vs_magic"], ".1f", 100) + (" %" if s["vs_magic"] else ""), cell(s["keyframes"], ".1f"),
+               cell(s["psnr"], ".2f"), cell(s["psnr_held_out"], ".2f"), f"{s['merged']} of {len(s['scenes'])}",
+               cell(s["rpe_max_cm"], ".2f")]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Ratios are per scene against that scene's pcd every-5th no-compaction cell (ours, and its content as "
+              "MAGiC-SLAM's code sends it), then averaged. keyframes: all agents'. merged: scenes where every agent merged; "
+              "worst RPE: over the merged scenes. A number in brackets: how many scenes have that figure. Each scene's own "
+              "table is OUT/<scene>/ablation.md."]
+    return "\n".join(lines) + "\n"
