@@ -40,25 +40,23 @@ MAX_KEYFRAMES = 8  # per submap, spread evenly, for the overlap search
 
 
 def _points_world(frame, T_world_cam: np.ndarray) -> np.ndarray:
-    K = frame.intrinsics
-    d = frame.depth[::PIXEL_STEP, ::PIXEL_STEP]
-    v, u = np.mgrid[0:frame.depth.shape[0]:PIXEL_STEP, 0:frame.depth.shape[1]:PIXEL_STEP]
-    ok = d > 0
-    z = d[ok]
-    xyz = np.stack([(u[ok] - K.cx) / K.fx * z, (v[ok] - K.cy) / K.fy * z, z])
-    return (T_world_cam[:3, :3] @ xyz + T_world_cam[:3, 3:4]).T
+    from cokoslam.geometry.projection import backproject_valid
+    from cokoslam.geometry.se3 import transform_points
+
+    every = np.zeros(frame.depth.shape, bool)
+    every[::PIXEL_STEP, ::PIXEL_STEP] = True
+    return transform_points(backproject_valid(frame.depth, frame.intrinsics.K, every & (frame.depth > 0)), T_world_cam)
 
 
 def _visible_share(points: np.ndarray, frame, T_world_cam: np.ndarray) -> float:
     """Share of `points` (world) that the camera sees at the depth its depth image has there."""
-    K = frame.intrinsics
-    T = np.linalg.inv(T_world_cam)
-    q = points @ T[:3, :3].T + T[:3, 3]
-    z = q[:, 2]
-    front = z > 0.1
-    u = np.round(q[front, 0] / z[front] * K.fx + K.cx).astype(int)
-    v = np.round(q[front, 1] / z[front] * K.fy + K.cy).astype(int)
+    from cokoslam.geometry.projection import project
+    from cokoslam.geometry.se3 import invert, transform_points
+
+    uv, z = project(transform_points(points, invert(T_world_cam)), frame.intrinsics.K)
     h, w = frame.depth.shape
+    front = z > 0.1
+    u, v = np.round(uv[front]).astype(int).T
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     zz = z[front][inside]
     seen = np.abs(frame.depth[v[inside], u[inside]] - zz) < DEPTH_TOLERANCE * zz

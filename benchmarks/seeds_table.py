@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
+
+from cokoslam.evaluation.ablation import mean_and_std
 
 
 def _get(d: dict | None, *keys):
@@ -72,13 +73,6 @@ def _fmt(v: float | None, name: str) -> str:
     return f"{v:.2f}"
 
 
-def stats(values: list[float]) -> tuple[float, float, float, float]:
-    n = len(values)
-    mean = sum(values) / n
-    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
-    return mean, std, min(values), max(values)
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", type=Path, nargs="+", help="run folders (each with metrics.json)")
@@ -109,7 +103,7 @@ def main() -> int:
         known = [float(v) for v in values if v is not None]
         cells = [_fmt(v, name) for v in values]
         if known:
-            mean, std, lo, hi = stats(known)
+            (mean, std), lo, hi = mean_and_std(known), min(known), max(known)
             tail = [_fmt(mean, name), _fmt(std, name), f"{_fmt(lo, name)} to {_fmt(hi, name)}"]
             if len(known) < n_runs:
                 tail[0] += f" ({len(known)} of {n_runs})"

@@ -239,6 +239,21 @@ def demo_scene(agents: int, frames: int, progress: bool = True, seed: int = 0) -
     return root
 
 
+def ablation_scenes(datasets: list[Path], seeds: str | None, agents: int, frames: int, make: bool = True) -> list[tuple[str, Path, int | None]]:
+    """(name, folder, config seed) of each scene of an ablation over several: the demo scene of each
+    of the comma-separated `seeds` (made and cached unless `make` is False), else each dataset folder
+    with the config's seed. Exactly one of the two must be given."""
+    if bool(datasets) == bool(seeds):
+        raise ValueError("ablation: give --dataset (one or more) or --seeds, not both and not neither")
+    if not seeds:
+        return [(d.name, d, None) for d in datasets]
+    try:
+        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(f"ablation: --seeds {seeds!r} is not a comma-separated list of integers") from None
+    return [(f"seed{s}", (demo_scene if make else demo_scene_path)(agents, frames, seed=s), s) for s in seed_list]
+
+
 def run_demo(agents: int = 2, frames: int = 300, out: Path = Path("runs/demo-2a"), overrides: list[str] | None = None,
              progress: bool = True, seed: int = 0) -> dict:
     from cokoslam.config import load_config

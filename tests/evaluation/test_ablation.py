@@ -121,3 +121,17 @@ def test_ablation_over_scenes_reports_mean_and_spread_per_cell(tmp_path):
     assert (tmp_path / "seed0" / "ablation.md").is_file() and json.loads((tmp_path / "ablation_seeds.json").read_text())["scenes"] == ["seed0", "seed1"]
     with pytest.raises(ValueError, match="share a folder name"):
         run_ablation_over_scenes("synthetic", [], tmp_path, [("a", tmp_path, None), ("a", tmp_path, 1)], report_only=True, progress=False)
+
+
+def test_ablation_scenes_come_from_folders_or_seeds_never_both(tmp_path):
+    from cokoslam.launch import ablation_scenes, demo_scene_path
+
+    a, b = tmp_path / "room_a", tmp_path / "room_b"
+    assert ablation_scenes([a, b], None, 2, 300) == [("room_a", a, None), ("room_b", b, None)]
+    assert ablation_scenes([], "0, 2", 2, 300, make=False) == [("seed0", demo_scene_path(2, 300, 0), 0),
+                                                               ("seed2", demo_scene_path(2, 300, 2), 2)]
+    for datasets, seeds in (([a], "1"), ([], None)):
+        with pytest.raises(ValueError, match="not both and not neither"):
+            ablation_scenes(datasets, seeds, 2, 300, make=False)
+    with pytest.raises(ValueError, match="comma-separated list of integers"):
+        ablation_scenes([], "0,x", 2, 300, make=False)

@@ -237,26 +237,15 @@ def ablation(
     Example: coko ablation synthetic --dataset out/demo_scene --out runs/ablation --set dataset.stride=2
     Example: coko ablation synthetic --seeds 0,1,2 --cells pcd-noK-noC,rd-K-C --out runs/ablation-seeds
     """
-    from cokoslam.launch import demo_scene, demo_scene_path, run_ablation, run_ablation_over_scenes
+    from cokoslam.launch import ablation_scenes, run_ablation, run_ablation_over_scenes
 
-    if bool(dataset) == bool(seeds):
-        raise typer.BadParameter("give --dataset (one or more) or --seeds, not both and not neither")
-    mode_list = tuple(m.strip() for m in modes.split(",") if m.strip())
-    cell_list = [c.strip() for c in cells.split(",") if c.strip()] if cells else None
-    if dataset and len(dataset) == 1:
-        run_ablation(config, list(set_ or []) + [f"dataset.path={dataset[0]}"], out, modes=mode_list, report_only=report_only,
-                     cells=cell_list)
-        return
-    if seeds:
-        try:
-            seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-        except ValueError:
-            raise typer.BadParameter(f"--seeds {seeds!r}: not a comma-separated list of integers") from None
-        make = demo_scene_path if report_only else demo_scene  # --report-only reads results back, it makes no scene
-        scenes = [(f"seed{s}", make(agents, frames, seed=s), s) for s in seed_list]
-    else:
-        scenes = [(d.name, d, None) for d in dataset]
-    run_ablation_over_scenes(config, list(set_ or []), out, scenes, modes=mode_list, report_only=report_only, cells=cell_list)
+    kwargs = dict(modes=tuple(m.strip() for m in modes.split(",") if m.strip()), report_only=report_only,
+                  cells=[c.strip() for c in cells.split(",") if c.strip()] if cells else None)
+    if dataset and len(dataset) == 1 and not seeds:  # one scene: its grid straight in OUT/
+        run_ablation(config, list(set_ or []) + [f"dataset.path={dataset[0]}"], out, **kwargs)
+    else:  # --report-only reads results back, it makes no scene
+        run_ablation_over_scenes(config, list(set_ or []), out, ablation_scenes(dataset or [], seeds, agents, frames, make=not report_only),
+                                 **kwargs)
 
 
 @app.command("eval")

@@ -149,7 +149,8 @@ def format_ablation(records: list[dict]) -> str:
 # --- several scenes (seeds) ----------------------------------------------------------------------
 
 
-def _mean_std(values: list[float]) -> tuple[float, float] | None:
+def mean_and_std(values: list[float]) -> tuple[float, float] | None:
+    """Mean and sample standard deviation (0 for one value); None for no values."""
     if not values:
         return None
     mean = sum(values) / len(values)
@@ -186,7 +187,7 @@ def seed_summary(records_by_scene: dict[str, list[dict]]) -> list[dict]:
                 figures["rpe_max_cm"].append(float(r["rpe_max"]["trans_cm"]))
         summary.append({"run": name, "mode": first["mode"], "keyframing": first["keyframing"], "compaction": first["compaction"],
                         "scenes": [s for s, _, _ in rows], "merged": sum(bool(r["merged"]) for _, r, _ in rows),
-                        **{k: None if (ms := _mean_std(v)) is None else {"mean": ms[0], "std": ms[1], "n": len(v)}
+                        **{k: None if (ms := mean_and_std(v)) is None else {"mean": ms[0], "std": ms[1], "n": len(v)}
                            for k, v in figures.items()}})
     return summary
 
