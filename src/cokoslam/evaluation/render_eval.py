@@ -4,7 +4,6 @@ each agent's own submaps at their keyframes (render.agents_submaps, the baseline
 
 from __future__ import annotations
 
-
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
