@@ -114,8 +114,12 @@ def test_a_run_with_the_live_view_records_what_the_server_and_agents_did(tiny_sc
             np.testing.assert_allclose(np.array(line), want, atol=1e-5)
 
     # Trajectories: the merged agents' keyframes, the same positions as trajectories/agent_<i>.tum.
-    logged = {e for e in rows if e.startswith("world/agent_")}
-    assert logged == {f"world/agent_{a}/trajectory" for a in summary["merged_agents"]}
+    # An agent drawn earlier and out of the merged frame at the end (e.g. the reference while agent
+    # 0's first submap had not arrived yet) ends with a Clear.
+    trajectories = {e: r for e, r in rows.items() if e.startswith("world/agent_")}
+    shown = {e for e, r in trajectories.items() if r[-1].get("Clear:is_recursive") is None}
+    assert shown == {f"world/agent_{a}/trajectory" for a in summary["merged_agents"]}
+    assert all(r[-1].get("Clear:is_recursive") is not None for e, r in trajectories.items() if e not in shown)
     for agent in summary["merged_agents"]:
         _, poses = read_tum(run / "trajectories" / f"agent_{agent}.tum")
         strip = np.array(rows[f"world/agent_{agent}/trajectory"][-1]["LineStrips3D:strips"][0])
