@@ -208,6 +208,15 @@ class RegistrationConfig(Section):
     color_check: bool = Field(True, description="reject registrations whose matched points disagree in colour (rd, pcd)")
     color_tolerance: float = Field(0.05, gt=0, description="mean absolute RGB difference under which a matched point agrees")
     min_color_agreement: float = Field(0.8, ge=0, le=1, description="fraction of matched points that must agree in colour")
+    keypoints: bool = Field(
+        True, description="coarse pose from SIFT matches between the two submaps' rendered keyframes (our addition, server/keypoints.py), "
+        "FPFH + RANSAC (the paper) only when they give fewer than min_keypoint_inliers; false: FPFH only")
+    keypoint_ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio test for keypoint matches")
+    keypoint_distance: float = Field(0.0125, gt=0, description="RANSAC inlier distance of matched 3D keypoints (x scene_scale)")
+    min_keypoint_inliers: int = Field(20, ge=3, description="keypoint RANSAC inliers a coarse pose needs to be used")
+    min_relative_fitness: float = Field(
+        0.5, ge=0, le=1, description="keypoint coarse poses: instead of min_fitness, the ICP fitness over the share of source points "
+        "within 4x icp_distance of the target (the overlap the pose implies) must reach this")
 
     max_inlier_rmse: float | None = Field(
         None, description="deprecated, ignored: the absolute bound of older configs (0.01, above the ICP distance, so it never rejected); "

@@ -27,6 +27,8 @@ metres), so registering two clouds gives T_targetanchor_sourceanchor directly.
 
 from __future__ import annotations
 
+import logging
+
 import cv2
 import numpy as np
 import torch
@@ -39,8 +41,15 @@ from cokoslam.rasterizer import RasterSettings
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
+log = logging.getLogger(__name__)
 
-def _model(msg: SubmapMessage) -> GaussianModel:
+
+REFERENCE_POINT_SPACING_M = 2.5 / 600.0  # Replica at full resolution: median depth / fx
+REFERENCE_VOXEL_M = 0.02  # the reference registration voxel (RegistrationConfig.voxel_size at scene_scale 1)
+
+
+def submap_model(msg: SubmapMessage) -> GaussianModel:
+    """The submap's Gaussians as a model (raises ValueError for a submap without any)."""
     if msg.n_gaussians == 0:
         raise ValueError(f"submap ({msg.agent_id}, {msg.submap_id}): no Gaussians to render depth from (rd)")
     return GaussianModel.from_raw({k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in msg.gaussians.items()})
@@ -51,7 +60,7 @@ def rendered_view(msg: SubmapMessage, render_cfg: RasterSettings, min_alpha: flo
                   model: GaussianModel | None = None, normalize: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Depth [H, W] (0 where alpha < min_alpha) and colour [H, W, 3] of the submap seen from T_wc
     (agent frame; default: the anchor). `normalize`: depth and colour divided by alpha."""
-    model = _model(msg) if model is None else model
+    model = submap_model(msg) if model is None else model
     T_wc = msg.anchor_pose if T_wc is None else T_wc
     viewmat = torch.as_tensor(invert(T_wc), dtype=model.dtype)
     out = render_gaussians(model.means, model.quats, model.scales, model.opacities, model.colors, msg.intrinsics, viewmat, render_cfg)
@@ -101,7 +110,7 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RasterSettings | None =
     where = f"submap ({msg.agent_id}, {msg.submap_id}), mode {msg.mode}"
     if msg.mode == "rd":
         cfg = RasterSettings() if render_cfg is None else render_cfg
-        model = _model(msg)
+        model = submap_model(msg)
         inv_anchor = invert(msg.anchor_pose)
         pts, cols = [], []
         for i in view_indices(len(msg.keyframe_poses), views):
@@ -140,6 +149,16 @@ def submap_colored_cloud(msg: SubmapMessage, render_cfg: RasterSettings | None =
 def submap_cloud(msg: SubmapMessage, render_cfg: RasterSettings | None = None, min_alpha: float = 0.9, views: int = 1) -> np.ndarray:
     """[M, 3] float64 registration cloud of `msg` in its anchor camera frame (mode = msg.mode)."""
     return submap_colored_cloud(msg, render_cfg, min_alpha, views)[0]
+
+
+def log_point_spacing(points: np.ndarray, fx: float, voxel: float) -> None:
+    """Say how a cloud's point spacing compares with the reference the metric registration parameters
+    were tuned for (Replica: about 4 mm at 2.5 m depth and fx = 600), i.e. which scene_scale fits."""
+    spacing = float(np.median(points[:, 2])) / fx
+    suggested = spacing / REFERENCE_POINT_SPACING_M
+    level = logging.WARNING if not 0.5 < voxel / (REFERENCE_VOXEL_M * suggested) < 2.0 else logging.INFO
+    log.log(level, "registration clouds: point spacing ~%.1f mm at the median depth; the reference parameters fit a "
+            "scene_scale of ~%.1f here (voxel %.3f m now)", 1000 * spacing, suggested, voxel)
 
 
 def voxel_downsample(points: np.ndarray, colors: np.ndarray | None, voxel: float) -> tuple[np.ndarray, np.ndarray | None]:

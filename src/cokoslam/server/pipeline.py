@@ -40,7 +40,8 @@ from cokoslam.config.schema import MergeConfig, PoseGraphConfig, RegistrationCon
 from cokoslam.gaussians.ply import write_ply
 from cokoslam.geometry.trajectory_io import write_tum
 from cokoslam.rasterizer import RasterSettings, resolve_device
-from cokoslam.server.clouds import submap_colored_cloud, voxel_downsample
+from cokoslam.server.clouds import log_point_spacing, submap_colored_cloud, voxel_downsample
+from cokoslam.server.keypoints import KeypointView, match_keypoints, submap_keypoints
 from cokoslam.server.live_view import ServerLiveView
 from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
 from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
@@ -53,8 +54,6 @@ log = logging.getLogger(__name__)
 NodeId = tuple[int, int]  # (agent, submap)
 SERVER_JSON_SCHEMA = 1
 TIMING_KEYS = ("loop_detection", "registration", "pose_graph", "merge", "refine", "total")
-REFERENCE_POINT_SPACING_M = 2.5 / 600.0  # Replica at full resolution: median depth / fx
-REFERENCE_VOXEL_M = 0.02  # the reference registration voxel (RegistrationConfig.voxel_size at scene_scale 1)
 
 
 @dataclass(frozen=True)
@@ -144,6 +143,8 @@ class LoopRecord:
     seconds: float = 0.0
     color_agreement: float | None = None
     T_target_source: np.ndarray | None = field(default=None, repr=False)  # p_anchorT = T p_anchorS (also kept when rejected, for diagnosis)
+    coarse: str | None = None  # "keypoints" or "fpfh": where registration's coarse pose came from
+    keypoint_inliers: int | None = None
 
     def to_json(self) -> dict:
         def num(x: float | None) -> float | None:
@@ -154,6 +155,7 @@ class LoopRecord:
             "accepted": self.accepted, "reason": self.reason, "fitness": num(self.fitness), "inlier_rmse": num(self.inlier_rmse),
             "robust_weight": num(self.robust_weight), "seconds": round(self.seconds, 4), "color_agreement": num(self.color_agreement),
             "T_target_source": None if self.T_target_source is None else _mat(self.T_target_source),
+            "coarse": self.coarse, "keypoint_inliers": self.keypoint_inliers,
         }
 
 
@@ -189,6 +191,7 @@ class ServerPipeline:
         self.order: list[NodeId] = []  # arrival order
         self.descriptors: dict[NodeId, SubmapDescriptors] = {}
         self.clouds: dict[NodeId, tuple[np.ndarray, np.ndarray | None]] = {}  # points, colours
+        self.keypoints: dict[NodeId, list[KeypointView]] = {}
         self.loops: list[LoopRecord] = []
         self.timing = {k: 0.0 for k in TIMING_KEYS}
         self.run_id: str | None = None
@@ -219,19 +222,17 @@ class ServerPipeline:
             msg = self.submaps[node]
             pts, cols = submap_colored_cloud(msg, self.render_cfg, self.p.rd_min_alpha, self.p.rd_views, self.p.rd_normalize_depth)
             if not self.clouds and len(pts):
-                self._log_density(pts, msg.intrinsics.fx)
+                log_point_spacing(pts, msg.intrinsics.fx, self.p.registration.voxel_size)
             self.clouds[node] = voxel_downsample(pts, cols if self.p.color_check else None, self.p.registration.voxel_size / 4)
         return self.clouds[node]
 
-    def _log_density(self, pts: np.ndarray, fx: float) -> None:
-        """Say once how the clouds' point spacing compares with the reference the metric parameters
-        were tuned for (Replica: about 4 mm at 2.5 m depth and fx = 600), i.e. which scene_scale fits."""
-        spacing = float(np.median(pts[:, 2])) / fx
-        suggested = spacing / REFERENCE_POINT_SPACING_M
-        voxel = self.p.registration.voxel_size
-        level = logging.WARNING if not 0.5 < voxel / (REFERENCE_VOXEL_M * suggested) < 2.0 else logging.INFO
-        log.log(level, "registration clouds: point spacing ~%.1f mm at the median depth; the reference parameters fit a "
-                "scene_scale of ~%.1f here (voxel %.3f m now)", 1000 * spacing, suggested, voxel)
+    def keypoint_matches(self, source: NodeId, target: NodeId) -> tuple[np.ndarray, np.ndarray]:
+        """Matched 3D keypoints of two stored submaps' rendered keyframes (server/keypoints.py), each
+        submap's keypoints computed once, from the same up to rd_views keyframes as an rd cloud."""
+        for node in (source, target):
+            if node not in self.keypoints:
+                self.keypoints[node] = submap_keypoints(self.submaps[node], self.render_cfg, self.p.rd_min_alpha, self.p.rd_views)
+        return match_keypoints(self.keypoints[source], self.keypoints[target], self.p.registration.keypoint_ratio)
 
     def add_submap(self, msg: SubmapMessage) -> list[LoopRecord]:
         """Store a submap, find and register its loop candidates, re-solve if a loop was accepted.
@@ -288,11 +289,12 @@ class ServerPipeline:
             guess = np.linalg.inv(self.submaps[target].anchor_pose) @ self.submaps[source].anchor_pose
             res = register_from_guess(cs, ct, guess, self.p.registration, col_s, col_t)
         else:
-            res = register(cs, ct, self.p.registration, col_s, col_t)
+            matches = self.keypoint_matches(source, target) if self.p.registration.keypoints else None
+            res = register(cs, ct, self.p.registration, col_s, col_t, matches)
         seconds = time.perf_counter() - t0
         self.timing["registration"] += seconds
         rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds,
-                         res.color_agreement, res.T_target_source)
+                         res.color_agreement, res.T_target_source, res.coarse, res.keypoint_inliers)
         if res.accepted:
             self.graph.add_loop(LoopEdge(source, target, res.T_target_source, res.information))
             self._dirty = True

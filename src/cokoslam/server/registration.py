@@ -27,6 +27,14 @@ wrong transforms reach the fitness of right ones (demo scene, scene_scale 8: fit
 matches metres off, 0.47-0.64 for right ones), while colours separate them clearly (agreement
 0.11-0.28 vs 0.91-0.94).
 
+Keypoint coarse pose (our addition, `registration.keypoints`): the pipeline matches SIFT keypoints
+of the two submaps' rendered keyframes (server/keypoints.py) and passes the 3D matches; RANSAC on
+them, refitted on its inliers, replaces FPFH + RANSAC when it has at least min_keypoint_inliers.
+Such a pose is accepted on ICP's fitness relative to the overlap it implies (min_relative_fitness)
+instead of the absolute min_fitness, with the same colour and inlier-RMSE tests. Measured on the
+demo scene of seed 1 (BENCHMARKS.md): FPFH put all 12 inter-agent proposals 1.35-6.65 m off;
+keypoints found 6 within 25 cm, and the true pose's absolute fitness there is 0.18-0.29.
+
 Metric parameters are the reference (Replica) values times `scene_scale`.
 """
 
@@ -34,13 +42,13 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from cokoslam.config.params import schema_defaults
 from cokoslam.config.schema import RegistrationConfig
-from cokoslam.geometry.se3 import rotation_angle_deg
+from cokoslam.geometry.se3 import rotation_angle_deg, transform_points
 from cokoslam.server.pose_graph import information_left_to_right
 
 log = logging.getLogger(__name__)
@@ -49,6 +57,9 @@ log = logging.getLogger(__name__)
 # uncoloured points); with fewer it cannot verify the pose and the loop is rejected.
 MIN_COLORED_CORRESPONDENCES = 100
 MIN_COLORED_FRACTION = 0.2
+KEYPOINT_RANSAC_CONFIDENCE = 0.99999
+# The overlap a pose implies: the share of source points within this many ICP distances of the target.
+OVERLAP_DISTANCE_FACTOR = 4.0
 
 
 @dataclass(frozen=True)
@@ -70,14 +81,17 @@ class RegistrationParams:
     max_inlier_rmse_ratio: float  # fraction of icp_distance
     color_tolerance: float
     min_color_agreement: float
+    keypoints: bool  # the pipeline matches rendered-keyframe keypoints and passes them to `register`
+    keypoint_ratio: float
+    keypoint_distance: float
+    min_keypoint_inliers: int
+    min_relative_fitness: float
     max_icp_correction_m: float = 0.10
     max_icp_correction_deg: float = 10.0
     information_points: int = 200
     seed: int = 0
 
     def scaled(self, s: float) -> "RegistrationParams":
-        from dataclasses import replace
-
         return replace(
             self,
             voxel_size=self.voxel_size * s,
@@ -85,6 +99,7 @@ class RegistrationParams:
             fpfh_radius=self.fpfh_radius * s,
             ransac_distance=self.ransac_distance * s,
             icp_distance=self.icp_distance * s,
+            keypoint_distance=self.keypoint_distance * s,
             max_icp_correction_m=self.max_icp_correction_m * s,
         )
 
@@ -101,6 +116,9 @@ class RegistrationResult:
     reason: str
     seconds: float
     color_agreement: float | None = None  # fraction of ICP correspondences with agreeing colours (None: no colours)
+    coarse: str = "fpfh"  # where the coarse pose came from: "keypoints" (rendered-keyframe matches) or "fpfh" (the paper)
+    keypoint_inliers: int | None = None  # keypoint RANSAC inliers (None: no keypoint matches given)
+    relative_fitness: float | None = None  # keypoint poses: ICP fitness / the overlap the pose implies
 
 
 def _cloud(points: np.ndarray, colors: np.ndarray | None = None):
@@ -133,10 +151,13 @@ def _input_clouds(source_points, target_points, source_colors, target_colors):
 
 
 def register(source_points: np.ndarray, target_points: np.ndarray, p: RegistrationParams = RegistrationParams(),
-             source_colors: np.ndarray | None = None, target_colors: np.ndarray | None = None) -> RegistrationResult:
+             source_colors: np.ndarray | None = None, target_colors: np.ndarray | None = None,
+             keypoint_matches: tuple[np.ndarray, np.ndarray] | None = None) -> RegistrationResult:
     """Register two clouds [M, 3] (each in its own anchor camera frame) with no initial guess.
 
-    Colours [M, 3] in [0, 1], when given for both clouds, enable the colour check."""
+    Colours [M, 3] in [0, 1], when given for both clouds, enable the colour check. `keypoint_matches`
+    (source [m, 3], target [m, 3] matched 3D keypoints, server/keypoints.py): RANSAC on them gives
+    the coarse pose when it finds at least min_keypoint_inliers; otherwise FPFH + RANSAC does."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -146,6 +167,11 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
         return fail(f"too few points ({len(source_points)}, {len(target_points)})")
     o3d.utility.random.seed(p.seed)
     src, tgt, use_colors = _input_clouds(source_points, target_points, source_colors, target_colors)
+    keypoint_inliers = None
+    if keypoint_matches is not None:
+        T_kp, keypoint_inliers = keypoint_coarse_pose(*keypoint_matches, p)
+        if keypoint_inliers >= p.min_keypoint_inliers:
+            return _refine_and_check(src, tgt, T_kp, float("nan"), p, use_colors, t0, check_correction=True, keypoint_inliers=keypoint_inliers)
     src_down, src_fpfh = _features(src, p)
     tgt_down, tgt_fpfh = _features(tgt, p)
     if len(src_down.points) < 10 or len(tgt_down.points) < 10:
@@ -159,7 +185,41 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
     T_coarse = np.asarray(ransac.transformation)
     if ransac.fitness <= 0:
         return fail("RANSAC found no consistent match")
-    return _refine_and_check(src, tgt, T_coarse, float(ransac.fitness), p, use_colors, t0, check_correction=True)
+    res = _refine_and_check(src, tgt, T_coarse, float(ransac.fitness), p, use_colors, t0, check_correction=True)
+    if keypoint_inliers is not None:
+        res = replace(res, keypoint_inliers=keypoint_inliers)
+    return res
+
+
+def keypoint_coarse_pose(source: np.ndarray, target: np.ndarray, p: RegistrationParams) -> tuple[np.ndarray, int]:
+    """(T_target_source [4, 4], inliers): RANSAC over matched 3D keypoints (source[i] <-> target[i]),
+    then a least-squares refit on the inliers at keypoint_distance and at half of it."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if len(source) < 3:
+        return np.eye(4), 0
+    src, tgt = _cloud(source), _cloud(target)
+    corr = np.repeat(np.arange(len(source), dtype=np.int32)[:, None], 2, axis=1)
+    d = p.keypoint_distance
+    ransac = reg.registration_ransac_based_on_correspondence(
+        src, tgt, o3d.utility.Vector2iVector(corr), d, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(p.edge_length_ratio), reg.CorrespondenceCheckerBasedOnDistance(d)],
+        # Matches are few (hundreds): a high confidence costs little and stops RANSAC from settling on
+        # a hypothesis with fewer inliers than the true pose has (measured with 0.999).
+        reg.RANSACConvergenceCriteria(p.ransac_iterations, KEYPOINT_RANSAC_CONFIDENCE))
+    T = np.asarray(ransac.transformation).copy()
+
+    def inliers(T: np.ndarray, dist: float) -> np.ndarray:
+        return np.flatnonzero(np.linalg.norm(transform_points(source, T) - target, axis=1) < dist)
+
+    for dist in (d, d / 2):
+        keep = inliers(T, dist)
+        if len(keep) < 3:
+            break
+        T = np.asarray(reg.TransformationEstimationPointToPoint(False).compute_transformation(
+            src, tgt, o3d.utility.Vector2iVector(np.repeat(keep.astype(np.int32)[:, None], 2, axis=1))))
+    return T, int(len(inliers(T, d)))
 
 
 def register_from_guess(source_points: np.ndarray, target_points: np.ndarray, T_guess: np.ndarray, p: RegistrationParams = RegistrationParams(),
@@ -176,8 +236,15 @@ def register_from_guess(source_points: np.ndarray, target_points: np.ndarray, T_
 
 
 def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: RegistrationParams, use_colors: bool, t0: float,
-                      check_correction: bool) -> RegistrationResult:
-    """Coarse-to-fine point-to-plane ICP from T_coarse, then the acceptance tests."""
+                      check_correction: bool, keypoint_inliers: int | None = None) -> RegistrationResult:
+    """Coarse-to-fine point-to-plane ICP from T_coarse, then the acceptance tests.
+
+    `keypoint_inliers` given (a keypoint coarse pose): the fitness test is relative to the overlap
+    the pose implies. Fused multi-view clouds of two submaps overlap in part only, so at the true
+    pose the absolute fitness of inter-agent pairs was 0.18-0.29 (seed 1 of the demo), below
+    min_fitness; wrong FPFH poses that slide walls onto walls reach more. The keypoint matches
+    already say which pose; the dense tests check that ICP converged (relative fitness) and that
+    colours agree."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -217,7 +284,13 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     dT = np.linalg.inv(T_coarse) @ T
     correction_m, correction_deg = float(np.linalg.norm(dT[:3, 3])), rotation_angle_deg(dT[:3, :3])
     reasons = []
-    if icp.fitness < p.min_fitness:
+    relative_fitness = None
+    if keypoint_inliers is not None:
+        overlap = reg.evaluate_registration(src_fine, tgt_fine, OVERLAP_DISTANCE_FACTOR * p.icp_distance, T).fitness
+        relative_fitness = float(icp.fitness / overlap) if overlap > 0 else 0.0
+        if relative_fitness < p.min_relative_fitness:
+            reasons.append(f"fitness {icp.fitness:.3f} is {relative_fitness:.2f} of the implied overlap {overlap:.3f} < {p.min_relative_fitness}")
+    elif icp.fitness < p.min_fitness:
         reasons.append(f"fitness {icp.fitness:.3f} < {p.min_fitness}")
     max_rmse = p.max_inlier_rmse_ratio * p.icp_distance
     if n_corr > 0 and icp.inlier_rmse > max_rmse:
@@ -231,4 +304,5 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     elif use_colors and color_agreement < p.min_color_agreement:
         reasons.append(f"colour agreement {color_agreement:.2f} < {p.min_color_agreement}")
     return RegistrationResult(T, float(icp.fitness), float(icp.inlier_rmse), ransac_fitness, n_corr, info,
-                              not reasons, "; ".join(reasons) or "ok", time.perf_counter() - t0, color_agreement)
+                              not reasons, "; ".join(reasons) or "ok", time.perf_counter() - t0, color_agreement,
+                              "fpfh" if keypoint_inliers is None else "keypoints", keypoint_inliers, relative_fitness)
