@@ -1,17 +1,19 @@
-"""What the merge's two additions buy: the paper's registration beside ours, on the same submaps.
+"""What the merge's additions buy: the paper's registration beside ours, on the same submaps.
 
-Our registration of `rd` submaps differs from the paper's in two ways: each submap's cloud fuses
-the renders of up to 8 of its keyframes (`registration.rd_views`; the paper: the anchor view) and a
+Our registration of `rd` submaps differs from the paper's in three ways: each submap's cloud fuses
+the renders of up to 8 of its keyframes (`registration.rd_views`; the paper: the anchor view), a
 registration is rejected when its matched points disagree in colour (`registration.color_check`;
-the paper has no such test). This replays one finished run's submaps through the server
-(`benchmarks/bm_server.py`) with the four combinations and prints, per row: loops proposed and
+the paper has no such test), and the coarse pose comes from SIFT matches between the two submaps'
+rendered keyframes, FPFH + RANSAC only when those give too few inliers (`registration.keypoints`;
+the paper: FPFH). This replays one finished run's submaps through the server
+(`benchmarks/bm_server.py`) with each combination and prints, per row: loops proposed and
 accepted, accepted loops that are wrong (more than 10 cm or 5 degrees from the true relative pose),
 each agent's relative pose error, and the PSNR of the merged map before refinement at the
 keyframes (the refinement is skipped: it would hide where registration put the submaps) beside
 the agents' own submaps.
 
 Usage:
-    .venv/bin/python benchmarks/bm_additions.py runs/demo-2a --dataset SCENE [--resize 320x240]
+    .venv/bin/python benchmarks/bm_additions.py runs/demo-2a --dataset SCENE [--resize 320x240] [--rows ours,fpfh]
     (SCENE: the run's dataset, e.g. ~/.cache/coko-slam/scenes/demo-2a-300f-320x240-s0)
 """
 
@@ -27,12 +29,20 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine  # noqa: E402
 
-ROWS = (
-    ("ours: up to 8 keyframe renders, colour check", ["registration.rd_views=8", "registration.color_check=true"]),
-    ("the paper: anchor view only, no colour check", ["registration.rd_views=1", "registration.color_check=false"]),
-    ("anchor view only, colour check", ["registration.rd_views=1", "registration.color_check=true"]),
-    ("up to 8 keyframe renders, no colour check", ["registration.rd_views=8", "registration.color_check=false"]),
-)
+ROWS = {  # key: (what the row is, config overrides)
+    "ours": ("ours: keypoints, up to 8 keyframe renders, colour check",
+             ["registration.keypoints=true", "registration.rd_views=8", "registration.color_check=true"]),
+    "fpfh": ("FPFH (no keypoints), up to 8 keyframe renders, colour check",
+             ["registration.keypoints=false", "registration.rd_views=8", "registration.color_check=true"]),
+    "keypoints-nocolour": ("keypoints, up to 8 keyframe renders, no colour check",
+                           ["registration.keypoints=true", "registration.rd_views=8", "registration.color_check=false"]),
+    "paper": ("the paper: FPFH, anchor view only, no colour check",
+              ["registration.keypoints=false", "registration.rd_views=1", "registration.color_check=false"]),
+    "anchor-colour": ("FPFH, anchor view only, colour check",
+                      ["registration.keypoints=false", "registration.rd_views=1", "registration.color_check=true"]),
+    "views-nocolour": ("FPFH, up to 8 keyframe renders, no colour check",
+                       ["registration.keypoints=false", "registration.rd_views=8", "registration.color_check=false"]),
+}
 WRONG_CM, WRONG_DEG = 10.0, 5.0
 
 
@@ -57,13 +67,18 @@ def main() -> int:
     ap.add_argument("run", type=Path, help="a finished run folder (its agent_*/submaps/*.coko are replayed)")
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--resize", default="320x240", help="frame size the agents mapped at (WxH)")
+    ap.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows to run, of {', '.join(ROWS)} (default: all)")
     args = ap.parse_args()
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        ap.error(f"--rows: unknown row(s) {', '.join(unknown)}; known: {', '.join(ROWS)}")
     print(f"machine: {machine(os.cpu_count() or 1)}")
     print(f"submaps of {args.run}, merged map before refinement\n")
     print("| registration | loops proposed / accepted | wrong accepted loops | relative pose error | "
           "merged map at the keyframes (coarse) / agents' submaps [dB] | registration [s] |")
     print("|---|---|---|---|---|---|")
-    for name, overrides in ROWS:
+    for name, overrides in (ROWS[r] for r in rows):
         r = replay(args.run, args.dataset, args.resize, overrides)
         accepted = [lp for lp in r["loops"] if lp["accepted"]]
         wrong = [lp for lp in accepted if lp.get("err_cm", 0) > WRONG_CM or lp.get("err_deg", 0) > WRONG_DEG]

@@ -118,7 +118,8 @@ def main() -> int:
         s, t = tuple(rec["source"]), tuple(rec["target"])
         T_gt = invert(gt_anchor[t]) @ gt_anchor[s]
         row = {"source": s, "target": t, "accepted": rec["accepted"], "fitness": rec["fitness"], "color": rec["color_agreement"],
-               "seconds": rec["seconds"], "reason": rec["reason"]}
+               "seconds": rec["seconds"], "reason": rec["reason"], "coarse": rec.get("coarse"), "keypoint_inliers": rec.get("keypoint_inliers"),
+               "relative_fitness": rec.get("relative_fitness")}
         if rec["T_target_source"] is not None:
             row["err_cm"], row["err_deg"] = pose_error(np.array(rec["T_target_source"]), T_gt)
         loops.append(row)
@@ -158,11 +159,12 @@ def main() -> int:
     print(f"\n{len(msgs)} submaps from agents {result['agents']}; merged {result['merged_agents']}, unmerged {result['unmerged_agents']}")
     print(f"settings: {result['settings']}")
     print(f"\nloops: {result['loops_proposed']} proposed, {result['loops_accepted']} accepted")
-    print(f"{'source':>8} {'target':>8} {'acc':>4} {'fitness':>8} {'colour':>7} {'err cm':>7} {'err deg':>8} {'s':>6}  reason")
+    print(f"{'source':>8} {'target':>8} {'acc':>4} {'coarse':>9} {'kp inl':>6} {'fitness':>8} {'rel fit':>7} {'colour':>7} {'err cm':>7} "
+          f"{'err deg':>8} {'s':>6}  reason")
     for r in loops:
         f = lambda x, fmt: "-" if x is None else format(x, fmt)  # noqa: E731
-        print(f"{str(r['source']):>8} {str(r['target']):>8} {'yes' if r['accepted'] else 'no':>4} {f(r['fitness'], '8.3f')} "
-              f"{f(r['color'], '7.2f')} {f(r.get('err_cm'), '7.1f')} {f(r.get('err_deg'), '8.2f')} {r['seconds']:6.1f}  {r['reason']}")
+        print(f"{str(r['source']):>8} {str(r['target']):>8} {'yes' if r['accepted'] else 'no':>4} {f(r['coarse'], '>9')} "
+              f"{f(r['keypoint_inliers'], '6d')} {f(r['fitness'], '8.3f')} {f(r['relative_fitness'], '7.2f')} {f(r['color'], '7.2f')} {f(r.get('err_cm'), '7.1f')} {f(r.get('err_deg'), '8.2f')} {r['seconds']:6.1f}  {r['reason']}")
     print("\nrelative pose error (agent_to_merged vs ground truth):")
     for a, e in rpe.items():
         print(f"  agent {a}: {e['trans_cm']:.2f} cm, {e['rot_deg']:.3f} deg")

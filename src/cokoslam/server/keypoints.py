@@ -29,7 +29,8 @@ from cokoslam.transport.messages import SubmapMessage
 @dataclass(frozen=True)
 class KeypointView:
     """The keypoints of one rendered keyframe: points [n, 3] float64 in the submap's anchor camera
-    frame and their SIFT descriptors [n, 128] float32."""
+    frame and their SIFT descriptors [n, 128] uint8 (OpenCV's are integers 0-255 held as float32:
+    kept as bytes, a quarter of the memory, since the server keeps every submap's keypoints)."""
 
     points: np.ndarray
     descriptors: np.ndarray
@@ -63,7 +64,7 @@ def submap_keypoints(msg: SubmapMessage, render_cfg: RasterSettings, min_alpha: 
         # Backproject at the sub-pixel keypoint location, with the depth of its pixel.
         K = msg.intrinsics.K
         pts = np.stack([(uv[ok, 0] - K[0, 2]) / K[0, 0] * z[ok], (uv[ok, 1] - K[1, 2]) / K[1, 1] * z[ok], z[ok]], axis=1)
-        out.append(KeypointView(transform_points(pts, inv_anchor @ T_wc), descriptors[ok].astype(np.float32)))
+        out.append(KeypointView(transform_points(pts, inv_anchor @ T_wc), descriptors[ok].clip(0, 255).astype(np.uint8)))
     return out
 
 
@@ -77,7 +78,8 @@ def match_keypoints(source: list[KeypointView], target: list[KeypointView], rati
         for t in target:
             if len(s.descriptors) < 2 or len(t.descriptors) < 2:
                 continue
-            pairs = [m for m in matcher.knnMatch(s.descriptors, t.descriptors, k=2) if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+            found = matcher.knnMatch(s.descriptors.astype(np.float32), t.descriptors.astype(np.float32), k=2)
+            pairs = [m for m in found if len(m) == 2 and m[0].distance < ratio * m[1].distance]
             if pairs:
                 src_pts.append(s.points[[m[0].queryIdx for m in pairs]])
                 tgt_pts.append(t.points[[m[0].trainIdx for m in pairs]])

@@ -145,6 +145,7 @@ class LoopRecord:
     T_target_source: np.ndarray | None = field(default=None, repr=False)  # p_anchorT = T p_anchorS (also kept when rejected, for diagnosis)
     coarse: str | None = None  # "keypoints" or "fpfh": where registration's coarse pose came from
     keypoint_inliers: int | None = None
+    relative_fitness: float | None = None  # keypoint poses: ICP fitness / the overlap the pose implies
 
     def to_json(self) -> dict:
         def num(x: float | None) -> float | None:
@@ -155,7 +156,7 @@ class LoopRecord:
             "accepted": self.accepted, "reason": self.reason, "fitness": num(self.fitness), "inlier_rmse": num(self.inlier_rmse),
             "robust_weight": num(self.robust_weight), "seconds": round(self.seconds, 4), "color_agreement": num(self.color_agreement),
             "T_target_source": None if self.T_target_source is None else _mat(self.T_target_source),
-            "coarse": self.coarse, "keypoint_inliers": self.keypoint_inliers,
+            "coarse": self.coarse, "keypoint_inliers": self.keypoint_inliers, "relative_fitness": num(self.relative_fitness),
         }
 
 
@@ -294,7 +295,7 @@ class ServerPipeline:
         seconds = time.perf_counter() - t0
         self.timing["registration"] += seconds
         rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds,
-                         res.color_agreement, res.T_target_source, res.coarse, res.keypoint_inliers)
+                         res.color_agreement, res.T_target_source, res.coarse, res.keypoint_inliers, res.relative_fitness)
         if res.accepted:
             self.graph.add_loop(LoopEdge(source, target, res.T_target_source, res.information))
             self._dirty = True
