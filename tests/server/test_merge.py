@@ -132,6 +132,23 @@ def test_refine_targets_use_corrected_poses():
     np.testing.assert_allclose(invert(views[0].viewmat.double().numpy()), X @ msgs[0].keyframe_poses[0], atol=1e-5)
 
 
+def test_refine_budget_grows_with_the_views_and_scales_move_only_when_asked():
+    rng = np.random.default_rng(5)
+    msgs = scene_submaps(rng, None)
+    merged = merge_submaps(msgs, {(0, s): m.anchor_pose for s, m in enumerate(msgs)}, 0.005)
+    views = refine_targets(msgs, merged.corrections, RasterSettings(), target_min_alpha=0.9)
+    g = {k: v.copy() for k, v in merged.gaussians.items()}
+    g["f_dc"] += 0.3
+    base = dict(lr_means=1e-3, lr_colors=0.02, prune_opacity=0.0, eval_views=0)
+    assert refine(g, views, RefineParams(iterations=3, min_passes=2.5, **base), RasterSettings()).iterations == 10  # ceil(2.5 x 4 views)
+    assert refine(g, views, RefineParams(iterations=12, min_passes=2.5, **base), RasterSettings()).iterations == 12
+    assert refine(g, views, RefineParams(iterations=0, min_passes=2.5, **base), RasterSettings()).iterations == 0  # 0 = off
+    fixed = refine(g, views, RefineParams(iterations=8, **base), RasterSettings()).gaussians
+    moved = refine(g, views, RefineParams(iterations=8, lr_scales=0.01, **base), RasterSettings()).gaussians
+    np.testing.assert_array_equal(fixed["log_scales"], g["log_scales"])
+    assert np.abs(moved["log_scales"] - g["log_scales"]).max() > 1e-3
+
+
 def test_refine_with_nothing_to_do():
     res = refine({k: v[:0] for k, v in random_raw(1, np.random.default_rng(0)).items()}, [], RefineParams(5, 1e-3, 1e-2, 0.005), RasterSettings())
     assert res.pruned == 0 and len(res.gaussians["means"]) == 0 and res.psnr_before is None

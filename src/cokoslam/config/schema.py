@@ -244,9 +244,13 @@ class MergeConfig(Section):
     carve_relative_margin: float = Field(0.02, ge=0, description="... or this fraction of that surface's depth, whichever is larger")
     carve_dedupe: bool = Field(False, description="also drop later submaps' Gaussians on surfaces an earlier submap observed (server/merge.py)")
     refine_iterations: int = Field(3000, ge=0)
+    refine_min_passes: float = Field(
+        0.0, ge=0, description="at least this many passes over the merged submaps' keyframe views (steps = max(refine_iterations, "
+        "passes x views): the budget grows with the map; 0 = refine_iterations alone, as the paper)")
     refine_lr_means: float = Field(1.6e-4, gt=0)
     refine_lr_colors: float = Field(2.5e-3, gt=0)
     refine_lr_opacities: float = Field(0.0, ge=0, description="0 = colour and position only (the paper)")
+    refine_lr_scales: float = Field(0.0, ge=0, description="log-scales refined too at this rate (0 = fixed, as the paper)")
     prune_opacity: float = Field(0.005, ge=0, lt=1)
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="where the merged map's refinement runs: auto = CUDA when a GPU and gsplat are there, else CPU; cuda fails without them")

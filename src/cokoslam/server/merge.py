@@ -29,6 +29,7 @@ once.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -129,6 +130,8 @@ class RefineParams:
     lambda_depth: float = 1.0
     target_min_alpha: float = 0.9
     lr_opacity: float = 0.0  # 0 = opacities fixed (the paper refines colour and position only)
+    lr_scales: float = 0.0  # 0 = scales fixed (log-scales otherwise)
+    min_passes: float = 0.0  # at least this many passes over the views: iterations grow with the map (0 = iterations as given)
     frustum_margin: float = 0.1  # metres of slack around each view's frustum when pre-selecting Gaussians
     eval_views: int = 16  # views for the before/after PSNR against the targets (0 = skip)
     seed: int = 0
@@ -309,7 +312,7 @@ def refine(
     render_cfg: RasterSettings,
     progress: bool = False,
 ) -> RefineResult:
-    """Optimise colours (f_dc) and positions (and opacities if lr_opacity > 0) against the submap
+    """Optimise colours (f_dc) and positions (and opacities / log-scales if their lr > 0) against the submap
     renders; prune opacity < prune_opacity at the end. The input arrays are not modified."""
     t0 = time.perf_counter()
     rng = np.random.default_rng(params.seed)
@@ -322,7 +325,8 @@ def refine(
     p = _torch_params(gaussians, params.device)
     n = len(p["means"])
     last = float("nan")
-    if params.iterations > 0 and views and n > 0:
+    iterations = max(params.iterations, math.ceil(params.min_passes * len(views))) if params.iterations > 0 else 0
+    if iterations > 0 and views and n > 0:
         means_np = gaussians["means"].astype(np.float64)
         max_scale = np.exp(gaussians["log_scales"].astype(np.float64)).max(1)
         for v in views:
@@ -330,10 +334,12 @@ def refine(
         groups = [{"params": [p["means"]], "lr": params.lr_means}, {"params": [p["f_dc"]], "lr": params.lr_colors}]
         if params.lr_opacity > 0:
             groups.append({"params": [p["opacity_logits"]], "lr": params.lr_opacity})
+        if params.lr_scales > 0:
+            groups.append({"params": [p["log_scales"]], "lr": params.lr_scales})
         for g in groups:
             g["params"][0].requires_grad_(True)
         opt = torch.optim.Adam(groups, eps=1e-15)
-        bar = tqdm(range(params.iterations), desc="refine", unit="it", disable=not progress, dynamic_ncols=True)
+        bar = tqdm(range(iterations), desc="refine", unit="it", disable=not progress, dynamic_ncols=True)
         order: list[int] = []
         for it in bar:
             if not order:  # one keyframe per step, every view once per pass (random order): even coverage
@@ -356,6 +362,6 @@ def refine(
     pruned = int((~keep).sum())
     out = {k: v[keep] for k, v in out.items()}
     after = target_psnr(out, eval_views, render_cfg) if eval_views else None
-    log.info("refine: %d iterations over %d views, loss %.4f, target PSNR %s -> %s dB, pruned %d", params.iterations, len(views), last,
+    log.info("refine: %d iterations over %d views, loss %.4f, target PSNR %s -> %s dB, pruned %d", iterations, len(views), last,
              "n/a" if before is None else f"{before:.2f}", "n/a" if after is None else f"{after:.2f}", pruned)
-    return RefineResult(out, params.iterations, pruned, before, after, last, time.perf_counter() - t0, eval_views)
+    return RefineResult(out, iterations, pruned, before, after, last, time.perf_counter() - t0, eval_views)

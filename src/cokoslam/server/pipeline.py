@@ -113,7 +113,8 @@ def server_params(cfg, refine_iterations: int | None = None, rd_views: int | Non
     reg = from_section(RegistrationParams, r, seed=cfg.seed).scaled(r.scene_scale)
     iterations = m.refine_iterations if refine_iterations is None else refine_iterations
     ref = RefineParams(iterations=iterations, lr_means=m.refine_lr_means, lr_colors=m.refine_lr_colors, prune_opacity=m.prune_opacity,
-                       lr_opacity=m.refine_lr_opacities, seed=cfg.seed, device=resolve_device(m.device, cfg.raster.backend, key="merge.device"))
+                       lr_opacity=m.refine_lr_opacities, lr_scales=m.refine_lr_scales, min_passes=m.refine_min_passes, seed=cfg.seed,
+                       device=resolve_device(m.device, cfg.raster.backend, key="merge.device"))
     params = ServerParams(from_section(LoopParams, cfg.server), reg, from_section(PoseGraphParams, cfg.pose_graph), ref, m.min_opacity,
                           r.rd_min_alpha, r.rd_views if rd_views is None else rd_views, r.rd_normalize_depth, r.color_check,
                           m.carve_relative_margin, m.carve_dedupe, registration_method=r.method, carve_margin_m=m.carve_margin)
