@@ -91,8 +91,15 @@ def wait_for_http(url: str, process: subprocess.Popen, seconds: float) -> None:
     raise AssertionError(f"{url} did not answer within {seconds} s")
 
 
-def colour_fraction(image_rgb: np.ndarray, colour, tolerance: float) -> float:
-    distance = np.linalg.norm(image_rgb.astype(np.float64) - np.asarray(colour, np.float64), axis=2)
+def colour_fraction(image_rgb: np.ndarray, colour, background, tolerance: float, min_alpha: float = 0.5) -> float:
+    """Share of pixels within `tolerance` of `colour` blended over `background` with alpha in
+    [min_alpha, 1]. The page fades the scene in: on a loaded machine chromium's virtual-time budget
+    can end mid-fade (one CI run drew the red splats as (255, 58, 58), alpha ~0.8 over white)."""
+    img = image_rgb.astype(np.float64)
+    bg, c = np.asarray(background, np.float64), np.asarray(colour, np.float64)
+    d = c - bg
+    alpha = np.clip(((img - bg) @ d) / max(float(d @ d), 1e-9), min_alpha, 1.0)
+    distance = np.linalg.norm(img - (bg + alpha[..., None] * d), axis=2)
     return float((distance < tolerance).mean())
 
 
@@ -125,9 +132,9 @@ def test_browser_shows_the_splats_and_trajectories(tmp_path):
     image = cv2.imread(str(shot))[:, :, ::-1]
     assert image.shape == (600, 800, 3)
     background = image[5:40, 330:440].reshape(-1, 3).mean(0)  # a strip of empty canvas at the top
-    red = colour_fraction(image, SPLAT_RED * 255, tolerance=60)
+    red = colour_fraction(image, SPLAT_RED * 255, background, tolerance=60)
     assert red > 0.05, f"only {red:.1%} of the pixels show the red splats (background {background}); see {shot}"
     assert np.linalg.norm(background - SPLAT_RED * 255) > 100  # and the canvas around them is not red
     for agent in (0, 1):
-        line = colour_fraction(image, AGENT_COLOURS[agent], tolerance=40)
+        line = colour_fraction(image, AGENT_COLOURS[agent], background, tolerance=40)
         assert line * image.shape[0] * image.shape[1] > 100, f"agent {agent}'s trajectory is not visible; see {shot}"
