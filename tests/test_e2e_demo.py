@@ -19,7 +19,7 @@ def test_two_agents_merge_over_zenoh(tmp_path):
     generate_dataset(scene, agents=2, frames=300, width=160, height=120, seed=0, progress=False)
     # Half the default's width, so Gauss-Newton on every 2nd row and column: the default's 80x60 samples.
     cfg = load_config("synthetic", [f"dataset.path={scene}", "dataset.resize=null", "dataset.stride=3", "tracking.gn_pixel_step=2",
-                                    "merge.refine_iterations=100"])
+                                    "merge.refine_min_passes=0", "merge.refine_iterations=100"])
     run = tmp_path / "run"
     metrics = run_and_evaluate(cfg, run, progress=False, timeout_s=900)
 

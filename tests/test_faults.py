@@ -38,7 +38,7 @@ from cokoslam.transport.wire import encode
 from cokoslam.transport.zenoh_link import AgentLink
 
 RUN = "faults"
-FAST = ["dataset.resize=null", "merge.refine_iterations=20", "transport.ack_timeout_s=1.0",
+FAST = ["dataset.resize=null", "merge.refine_min_passes=0", "merge.refine_iterations=20", "transport.ack_timeout_s=1.0",
         "keyframing.mode=every_n", "keyframing.every_n=8", "keyframing.new_submap_every=20",
         "mapping.new_submap_iterations=60", "mapping.iterations=10", "tracking.iterations=10"]
 

@@ -614,7 +614,7 @@ def test_two_agents_from_a_ros1_and_an_mcap_bag_merge(tmp_path, icl_root):
     write_bag(tmp_path / "bags" / "agent0.bag", "ros1", first)
     write_bag(tmp_path / "bags" / "agent1", "mcap", second)
     cfg = load_config("icl", [f"dataset.path={tmp_path / 'bags'}", "dataset.kind=rosbag", "dataset.rosbag.gt_topic=gt_pose",
-                              "merge.refine_iterations=50"])
+                              "merge.refine_min_passes=0", "merge.refine_iterations=50"])
     ds = load_dataset("rosbag", cfg.dataset.path, resize=cfg.dataset.resize, **cfg.dataset.loader_kwargs())
     np.testing.assert_allclose(ds.relative_gt(0, 1), invert(first.poses[0]) @ second.poses[0], atol=1e-9)  # frame 8 from frame 0
     metrics = run_and_evaluate(cfg, tmp_path / "run", progress=False, timeout_s=300)

@@ -33,7 +33,7 @@ SMALL_RUN = ["dataset.resize=null", "dataset.frame_limit=24", "keyframing.mode=e
              "keyframing.new_submap_every=8", "mapping.new_submap_iterations=30", "mapping.iterations=5", "tracking.iterations=0",
              "compaction.enabled=false", "registration.ransac_iterations=5000", "registration.icp_iterations=100",
              "registration.rd_views=2", "registration.max_inlier_rmse_ratio=0.9", "server.max_candidates_per_submap=2",
-             "merge.refine_iterations=5", "transport.ack_timeout_s=1.0", "live.enabled=true", f"live.map_points={MAP_POINTS}"]
+             "merge.refine_min_passes=0", "merge.refine_iterations=5", "transport.ack_timeout_s=1.0", "live.enabled=true", f"live.map_points={MAP_POINTS}"]
 
 
 def entity_rows(path: Path) -> dict[str, list[dict]]:

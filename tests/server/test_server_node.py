@@ -71,7 +71,7 @@ def _malformed(valid: bytes) -> dict[str, bytes]:
     }
 
 
-FAST = ["dataset.resize=null", "merge.refine_iterations=20", "transport.ack_timeout_s=1.0",
+FAST = ["dataset.resize=null", "merge.refine_min_passes=0", "merge.refine_iterations=20", "transport.ack_timeout_s=1.0",
         "keyframing.mode=every_n", "keyframing.every_n=8", "keyframing.new_submap_every=20",
         "mapping.new_submap_iterations=60", "mapping.iterations=10", "tracking.iterations=10"]
 

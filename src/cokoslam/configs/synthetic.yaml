@@ -50,6 +50,13 @@ merge:
   # merged PSNR 32.71 dB (300 steps, opacities fixed), 33.35 (300, opacity lr 0.05), 34.10 (600,
   # 0.05); the agents' own submaps 35.74 dB.
   refine_iterations: 600
+  # At least 7 passes over the keyframe views, the two-agent demo's 600 / 89: with 3 and 4 agents
+  # (181 and 242 views) 600 steps are 3.3 and 2.5 passes, and the merged map ended 1.2-1.6 dB below
+  # the submaps; log-scales refined too (lr chosen once, near the mapper's 0.006, not swept).
+  # Measured on the same submaps (benchmarks/bm_server.py, BENCHMARKS.md "A merge that keeps the
+  # submaps' quality"): 3 agents 1.22 -> 0.81 dB below, 4 agents 1.62 -> 1.00 dB below.
+  refine_min_passes: 7
+  refine_lr_scales: 0.005
   refine_lr_means: 3.2e-4
   refine_lr_colors: 0.01
   refine_lr_opacities: 0.05
