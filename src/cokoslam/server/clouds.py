@@ -57,9 +57,11 @@ def submap_model(msg: SubmapMessage) -> GaussianModel:
 
 @torch.no_grad()
 def rendered_view(msg: SubmapMessage, render_cfg: RasterSettings, min_alpha: float, T_wc: np.ndarray | None = None,
-                  model: GaussianModel | None = None, normalize: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                  model: GaussianModel | None = None, normalize: bool = True,
+                  normalize_depth: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Depth [H, W] (0 where alpha < min_alpha) and colour [H, W, 3] of the submap seen from T_wc
-    (agent frame; default: the anchor). `normalize`: depth and colour divided by alpha."""
+    (agent frame; default: the anchor). `normalize`: colour (and depth, unless `normalize_depth`
+    says otherwise) divided by alpha."""
     model = submap_model(msg) if model is None else model
     T_wc = msg.anchor_pose if T_wc is None else T_wc
     viewmat = torch.as_tensor(invert(T_wc), dtype=model.dtype)
@@ -67,8 +69,9 @@ def rendered_view(msg: SubmapMessage, render_cfg: RasterSettings, min_alpha: flo
     alpha = out.alpha.numpy().astype(np.float64)
     depth = out.depth.numpy().astype(np.float64)
     rgb = out.rgb.numpy().astype(np.float64)
-    if normalize:
+    if normalize if normalize_depth is None else normalize_depth:
         depth = depth / np.maximum(alpha, 1e-6)
+    if normalize:
         rgb = rgb / np.maximum(alpha, 1e-6)[..., None]
     keep = (alpha >= max(min_alpha, 1e-6)) & np.isfinite(depth) & (depth > 0)
     return np.where(keep, depth, 0.0), np.clip(rgb, 0.0, 1.0)

@@ -48,8 +48,7 @@ def submap_keypoints(msg: SubmapMessage, render_cfg: RasterSettings, min_alpha: 
     out = []
     for i in view_indices(len(msg.keyframe_poses), views):
         T_wc = msg.keyframe_poses[i]
-        depth, _ = rendered_view(msg, render_cfg, min_alpha, T_wc, model, normalize=False)
-        _, rgb = rendered_view(msg, render_cfg, min_alpha, T_wc, model, normalize=True)
+        depth, rgb = rendered_view(msg, render_cfg, min_alpha, T_wc, model, normalize=True, normalize_depth=False)
         gray = cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
         found, descriptors = sift.detectAndCompute(gray, (depth > 0).astype(np.uint8) * 255)
         if descriptors is None or not found:

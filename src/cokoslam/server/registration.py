@@ -191,6 +191,13 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
     return res
 
 
+def _pairs(idx: np.ndarray):
+    """Open3D correspondences (i, i): source[i] is matched with target[i]."""
+    import open3d as o3d
+
+    return o3d.utility.Vector2iVector(np.repeat(np.asarray(idx, np.int32)[:, None], 2, axis=1))
+
+
 def keypoint_coarse_pose(source: np.ndarray, target: np.ndarray, p: RegistrationParams) -> tuple[np.ndarray, int]:
     """(T_target_source [4, 4], inliers): RANSAC over matched 3D keypoints (source[i] <-> target[i]),
     then a least-squares refit on the inliers at keypoint_distance and at half of it."""
@@ -200,10 +207,9 @@ def keypoint_coarse_pose(source: np.ndarray, target: np.ndarray, p: Registration
     if len(source) < 3:
         return np.eye(4), 0
     src, tgt = _cloud(source), _cloud(target)
-    corr = np.repeat(np.arange(len(source), dtype=np.int32)[:, None], 2, axis=1)
     d = p.keypoint_distance
     ransac = reg.registration_ransac_based_on_correspondence(
-        src, tgt, o3d.utility.Vector2iVector(corr), d, reg.TransformationEstimationPointToPoint(False), 3,
+        src, tgt, _pairs(np.arange(len(source))), d, reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(p.edge_length_ratio), reg.CorrespondenceCheckerBasedOnDistance(d)],
         # Matches are few (hundreds): a high confidence costs little and stops RANSAC from settling on
         # a hypothesis with fewer inliers than the true pose has (measured with 0.999).
@@ -217,8 +223,7 @@ def keypoint_coarse_pose(source: np.ndarray, target: np.ndarray, p: Registration
         keep = inliers(T, dist)
         if len(keep) < 3:
             break
-        T = np.asarray(reg.TransformationEstimationPointToPoint(False).compute_transformation(
-            src, tgt, o3d.utility.Vector2iVector(np.repeat(keep.astype(np.int32)[:, None], 2, axis=1))))
+        T = np.asarray(reg.TransformationEstimationPointToPoint(False).compute_transformation(src, tgt, _pairs(keep)))
     return T, int(len(inliers(T, d)))
 
 
