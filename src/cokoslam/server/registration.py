@@ -33,7 +33,7 @@ them, refitted on its inliers, replaces FPFH + RANSAC when it has at least min_k
 Such a pose is accepted on ICP's fitness relative to the overlap it implies (min_relative_fitness)
 instead of the absolute min_fitness, with the same colour and inlier-RMSE tests. Measured on the
 demo scene of seed 1 (BENCHMARKS.md): FPFH put all 12 inter-agent proposals 1.35-6.65 m off;
-keypoints found 6 within 25 cm, and the true pose's absolute fitness there is 0.18-0.29.
+with keypoints 6 of them end within 26 cm (benchmarks/bm_server.py's loop table), and the true pose's absolute fitness there is 0.18-0.29.
 
 Metric parameters are the reference (Replica) values times `scene_scale`.
 """
