@@ -1,6 +1,7 @@
 // The shared per-pixel alpha (cokoslam/raster/composite_alpha.hpp) and the kernels that use it:
 // replaying each pixel's tile list through AlphaRule reproduces the forward's final transmittance
-// and last contributor bit for bit, and the backward counts exactly the forward's contributors.
+// and last contributor bit for bit (with fused multiply-adds for the AVX2 variant, without for the
+// portable one), and the backward counts exactly the forward's contributors.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -33,7 +34,7 @@ struct Replay {
 };
 
 template <typename S>
-Replay<S> replay_pixel(const Scene<S>& s, const Bins& b, int u, int v) {
+Replay<S> replay_pixel(const Scene<S>& s, const Bins& b, int u, int v, bool fused = false) {
   const CompositeParams& p = s.p;
   const AlphaRule<S> rule(p);
   const int t = (v / p.tile_size) * coko::raster::tiles_x(p) + u / p.tile_size;
@@ -47,9 +48,9 @@ Replay<S> replay_pixel(const Scene<S>& s, const Bins& b, int u, int v) {
     coko::raster::pixel_range(mx - rad, mx + rad, p.width - 1, c0, c1);
     coko::raster::pixel_range(my - rad, my + rad, p.height - 1, r0, r1);
     if (u < c0 || u > c1 || v < r0 || v > r1) continue;
-    const PixelAlpha<S, 1> a =
-        rule.template eval<1>(s.conics[3 * g], s.conics[3 * g + 1], s.conics[3 * g + 2], s.opacities[g], S(u) - mx,
-                              S(v) - my);
+    const S ca = s.conics[3 * g], cb = s.conics[3 * g + 1], cc = s.conics[3 * g + 2], o = s.opacities[g];
+    const PixelAlpha<S, 1> a = fused ? rule.template eval<1, true>(ca, cb, cc, o, S(u) - mx, S(v) - my)
+                                     : rule.template eval<1, false>(ca, cb, cc, o, S(u) - mx, S(v) - my);
     if (!rule.counts(a.alpha)) continue;
     const S t_next = rule.next_T(r.T, a.alpha);
     if (rule.stops(t_next)) {
@@ -71,7 +72,7 @@ const SceneSpec kScenes[] = {
 };
 
 template <typename S>
-void expect_forward_replays(const SceneSpec& spec, const std::string& what) {
+void expect_forward_replays(const SceneSpec& spec, const std::string& what, bool fused = false) {
   SCOPED_TRACE(what);
   const Scene<S> s = coko_test::make_scene<S>(spec);
   const Bins b = coko_test::bin(s);
@@ -80,7 +81,7 @@ void expect_forward_replays(const SceneSpec& spec, const std::string& what) {
   for (int v = 0; v < s.p.height; ++v) {
     for (int u = 0; u < s.p.width; ++u) {
       const size_t pix = size_t(v) * s.p.width + u;
-      const Replay<S> r = replay_pixel(s, b, u, v);
+      const Replay<S> r = replay_pixel(s, b, u, v, fused);
       stopped += r.stopped;
       // Bit for bit: the forward's T is the running product of the helper's (1 - alpha).
       ASSERT_EQ(im.T[pix], r.T) << "pixel (" << u << ", " << v << ")";
@@ -95,7 +96,8 @@ void expect_forward_replays(const SceneSpec& spec, const std::string& what) {
 // it skips g). They must be the forward's (the replay's), with the same weights up to the
 // rounding of the backward's T recovery.
 template <typename S>
-void expect_backward_counts_forward_contributors(const SceneSpec& spec, double rel, const std::string& what) {
+void expect_backward_counts_forward_contributors(const SceneSpec& spec, double rel, const std::string& what,
+                                                 bool fused = false) {
   SCOPED_TRACE(what);
   const Scene<S> s = coko_test::make_scene<S>(spec);
   const Bins b = coko_test::bin(s);
@@ -107,7 +109,7 @@ void expect_backward_counts_forward_contributors(const SceneSpec& spec, double r
   for (int v = 0; v < s.p.height; v += 3) {
     for (int u = (v / 3) % 4; u < s.p.width; u += 4) {
       const size_t pix = size_t(v) * s.p.width + u;
-      const Replay<S> r = replay_pixel(s, b, u, v);
+      const Replay<S> r = replay_pixel(s, b, u, v, fused);
       v_rgb[3 * pix] = S(1);
       const coko_test::Grads<S> g = coko_test::backward(s, b, im, v_rgb, v_depth, v_alpha, false);
       v_rgb[3 * pix] = S(0);
@@ -128,8 +130,9 @@ void expect_backward_counts_forward_contributors(const SceneSpec& spec, double r
 TEST(RasterAlpha, ForwardTransmittanceIsTheProductOfTheSharedAlphas) {
   for (const SceneSpec& spec : kScenes) {
     const std::string name = "seed " + std::to_string(spec.seed);
-    coko_test::for_each_simd_variant(
-        [&](const char* variant) { expect_forward_replays<float>(spec, name + " float " + variant); });
+    coko_test::for_each_simd_variant([&](const char* variant) {
+      expect_forward_replays<float>(spec, name + " float " + variant, std::string(variant) == "avx2");
+    });
     expect_forward_replays<double>(spec, name + " double");
   }
 }
@@ -138,7 +141,8 @@ TEST(RasterAlpha, BackwardCountsExactlyTheForwardsContributors) {
   for (const SceneSpec& spec : {kScenes[0], kScenes[2]}) {
     const std::string name = "seed " + std::to_string(spec.seed);
     coko_test::for_each_simd_variant([&](const char* variant) {
-      expect_backward_counts_forward_contributors<float>(spec, 1e-4, name + " float " + variant);
+      expect_backward_counts_forward_contributors<float>(spec, 1e-4, name + " float " + variant,
+                                                         std::string(variant) == "avx2");
     });
     expect_backward_counts_forward_contributors<double>(spec, 1e-11, name + " double");
   }

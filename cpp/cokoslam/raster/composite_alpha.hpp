@@ -42,12 +42,13 @@ struct AlphaRule {
       : alpha_min(S(p.alpha_min)), alpha_max(S(p.alpha_max)), t_min(S(p.transmittance_min)) {}
 
   // Alpha of the Gaussian with conic (a, b, c) and opacity o at offsets (dx, dy) from its mean.
-  template <int L>
+  // Fused: the same formula with fused multiply-adds (the AVX2 kernels; simd_dispatch.hpp).
+  template <int L, bool Fused = false>
   COKO_INLINE PixelAlpha<S, L> eval(S a, S b, S c, S opacity, typename Lanes<S, L>::V dx, S dy) const {
     using V = typename Lanes<S, L>::V;
     const S cdy2 = c * dy * dy;  // shared by the lanes of a row
-    const V sigma = S(0.5) * (a * dx * dx + cdy2) + b * dx * dy;
-    const V gauss = exp_neg_lanes<S, L>(-sigma);
+    const V sigma = mul_add<Fused>(b * dx, V{} + dy, S(0.5) * mul_add<Fused>(a * dx, dx, V{} + cdy2));
+    const V gauss = exp_neg_lanes<S, L, Fused>(-sigma);
     const V og = opacity * gauss;
     return {gauss, og, select(og < alpha_max, og, V{} + alpha_max)};
   }

@@ -15,6 +15,14 @@
 #pragma GCC diagnostic ignored "-Wpsabi"
 #endif
 
+// Every helper here is inlined into the kernel that calls it (which may be compiled for another
+// target than this header's default, simd_dispatch.hpp).
+#if defined(__GNUC__)
+#define COKO_LANES_INLINE inline __attribute__((always_inline))
+#else
+#define COKO_LANES_INLINE inline
+#endif
+
 namespace coko::raster {
 
 // Vector types by width (GCC does not apply vector_size to a typedef that depends on a template
@@ -120,10 +128,28 @@ inline M mask_not(M mask) {
   }
 }
 
+// a * b + c lane-wise. Fused: one rounding (std::fma per lane, which GCC turns into one vector
+// fused multiply-add where the caller's target has FMA; the scalar version is what tests replay
+// the fused kernels with). Not fused: a multiply then an add, two roundings.
+template <bool Fused, typename V>
+COKO_LANES_INLINE V mul_add(V a, V b, V c) {
+  if constexpr (!Fused) {
+    return a * b + c;
+  } else if constexpr (std::is_arithmetic_v<V>) {
+    return std::fma(a, b, c);
+  } else {
+    constexpr int L = int(sizeof(V) / sizeof(a[0]));
+    V r;
+    for (int l = 0; l < L; ++l) r[l] = std::fma(a[l], b[l], c[l]);
+    return r;
+  }
+}
+
 // exp(x) for x <= 0, lane-wise: Cody-Waite range reduction and a degree-6 polynomial (Cephes
-// coefficients), about 1-2 ulp in float. No branches, so it vectorises. float64 uses std::exp.
-template <typename S, int L>
-inline typename Lanes<S, L>::V exp_neg_lanes(typename Lanes<S, L>::V x) {
+// coefficients), about 1-2 ulp in float, with fused multiply-adds when Fused. No branches, so it
+// vectorises. float64 uses std::exp.
+template <typename S, int L, bool Fused = false>
+COKO_LANES_INLINE typename Lanes<S, L>::V exp_neg_lanes(typename Lanes<S, L>::V x) {
   using LN = Lanes<S, L>;
   using V = typename LN::V;
   if constexpr (std::is_same_v<S, double>) {
@@ -133,13 +159,14 @@ inline typename Lanes<S, L>::V exp_neg_lanes(typename Lanes<S, L>::V x) {
     const V t = x * S(1.44269504088896341);
     // Round to nearest with the 1.5 * 2^23 trick (SSE2 has no vector round instruction).
     const V n = (t + S(12582912.0)) - S(12582912.0);
-    const V r = (x - n * S(0.693359375)) - n * S(-2.12194440e-4);
-    V p = r * S(1.9875691500e-4) + S(1.3981999507e-3);
-    p = p * r + S(8.3334519073e-3);
-    p = p * r + S(4.1665795894e-2);
-    p = p * r + S(1.6666665459e-1);
-    p = p * r + S(5.0000001201e-1);
-    p = p * r * r + r + S(1);
+    const V k = V{} + S(1);  // V{} + s broadcasts s (a no-op for scalars)
+    const V r = mul_add<Fused>(n, k * S(2.12194440e-4), mul_add<Fused>(n, k * S(-0.693359375), x));
+    V p = mul_add<Fused>(r, k * S(1.9875691500e-4), k * S(1.3981999507e-3));
+    p = mul_add<Fused>(p, r, k * S(8.3334519073e-3));
+    p = mul_add<Fused>(p, r, k * S(4.1665795894e-2));
+    p = mul_add<Fused>(p, r, k * S(1.6666665459e-1));
+    p = mul_add<Fused>(p, r, k * S(5.0000001201e-1));
+    p = mul_add<Fused>(p * r, r, r) + S(1);
     return p * LN::bits_to_float((LN::to_int(n) + 127) << 23);
   }
 }

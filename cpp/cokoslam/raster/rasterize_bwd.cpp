@@ -1,6 +1,6 @@
-// See rasterize_fwd.cpp for why these options are set (no computed value changes).
+// See rasterize_fwd.cpp for why these options are set.
 #if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC optimize("no-trapping-math", "no-math-errno")
+#pragma GCC optimize("no-trapping-math", "no-math-errno", "fp-contract=off")
 #pragma GCC diagnostic ignored "-Wpsabi"
 #endif
 #include "cokoslam/raster/rasterize_bwd.hpp"
@@ -38,10 +38,10 @@ struct BwdScratch {
 };
 constexpr int kBwdState = 11;
 
-// acc[0 .. L) += x (unaligned: a std::vector gives no vector alignment).
-template <typename S, int L>
-COKO_INLINE void add_lanes(S* acc, typename Lanes<S, L>::V x) {
-  Lanes<S, L>::store(acc, Lanes<S, L>::load(acc) + x);
+// acc[0 .. L) += x y (unaligned: a std::vector gives no vector alignment).
+template <typename S, int L, bool Fused>
+COKO_INLINE void add_product(S* acc, typename Lanes<S, L>::V x, typename Lanes<S, L>::V y) {
+  Lanes<S, L>::store(acc, mul_add<Fused>(x, y, Lanes<S, L>::load(acc)));
 }
 
 // Lanes of the portable variant: one SSE2 register of floats, or scalars for float64.
@@ -54,7 +54,7 @@ constexpr int lanes_for() {
 // its overlapping entries from the last one counted at any of its pixels. Gradient sums go to
 // per-entry, per-lane accumulators, reduced into the entries' slots after each batch in a fixed
 // order.
-template <typename S, int L, bool GEOM>
+template <typename S, int L, bool GEOM, bool Fused>
 COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
                           BwdScratch<S>& scratch, const S* final_T, const int32_t* last_in, const S* v_rgb,
                           const S* v_depth, const S* v_alpha, S* slots) {
@@ -127,7 +127,7 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
           // The same call as in fwd_tile: the alphas (and every skip decision) match bit for bit.
           const S dy = S(v) - e.my;
           const V dx = px - e.mx;
-          const PixelAlpha<S, L> pa = rule.template eval<L>(e.a, e.b, e.c, e.op, dx, dy);
+          const PixelAlpha<S, L> pa = rule.template eval<L, Fused>(e.a, e.b, e.c, e.op, dx, dy);
           const V gauss = pa.gauss, og = pa.og, alpha = pa.alpha;
           const auto use = (u >= lo[kb]) & (u <= hi[kb]) & (last >= b0 + kb) & rule.counts(alpha);
           // Lanes that do not use this entry get alpha 0: every update below is then exactly a
@@ -138,29 +138,31 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
           // loop-carried chain (a division there would bound the loop by its latency).
           const V tk = T * (S(1) / one_minus);
           const V w = au * tk;
-          const V v_a = tk * (gr * (e.cr - Rr) + gg * (e.cg - Rg) + gb * (e.cb - Rb) + gd * (e.z - Rd) +
-                              ga * (S(1) - Ra));
+          V dot = mul_add<Fused>(gg, e.cg - Rg, gr * (e.cr - Rr));
+          dot = mul_add<Fused>(gb, e.cb - Rb, dot);
+          dot = mul_add<Fused>(gd, e.z - Rd, dot);
+          const V v_a = tk * mul_add<Fused>(ga, S(1) - Ra, dot);
           T = tk;
-          Rr = au * e.cr + one_minus * Rr;
-          Rg = au * e.cg + one_minus * Rg;
-          Rb = au * e.cb + one_minus * Rb;
-          Rd = au * e.z + one_minus * Rd;
-          Ra = au + one_minus * Ra;
+          Rr = mul_add<Fused>(au, V{} + e.cr, one_minus * Rr);
+          Rg = mul_add<Fused>(au, V{} + e.cg, one_minus * Rg);
+          Rb = mul_add<Fused>(au, V{} + e.cb, one_minus * Rb);
+          Rd = mul_add<Fused>(au, V{} + e.z, one_minus * Rd);
+          Ra = mul_add<Fused>(one_minus, Ra, au);
           // alpha = o exp(-sigma) below the cap; the cap blocks the gradient (as torch.clamp does).
           const V v_a_live = select(use & (og <= rule.alpha_max), v_a, V{});
           S* acc = scratch.acc.data() + size_t(kb) * kSlotSize * L;
-          add_lanes<S, L>(acc + kR * L, w * gr);
-          add_lanes<S, L>(acc + kG * L, w * gg);
-          add_lanes<S, L>(acc + kB * L, w * gb);
-          add_lanes<S, L>(acc + kZ * L, w * gd);
-          add_lanes<S, L>(acc + kOp * L, v_a_live * gauss);
+          add_product<S, L, Fused>(acc + kR * L, w, gr);
+          add_product<S, L, Fused>(acc + kG * L, w, gg);
+          add_product<S, L, Fused>(acc + kB * L, w, gb);
+          add_product<S, L, Fused>(acc + kZ * L, w, gd);
+          add_product<S, L, Fused>(acc + kOp * L, v_a_live, gauss);
           if constexpr (GEOM) {
             const V v_sigma = -v_a_live * og;
-            add_lanes<S, L>(acc + kCa * L, v_sigma * (S(0.5) * dx * dx));
-            add_lanes<S, L>(acc + kCb * L, v_sigma * (dx * dy));
-            add_lanes<S, L>(acc + kCc * L, v_sigma * (S(0.5) * dy * dy));
-            add_lanes<S, L>(acc + kMx * L, -(v_sigma * (e.a * dx + e.b * dy)));
-            add_lanes<S, L>(acc + kMy * L, -(v_sigma * (e.b * dx + e.c * dy)));
+            add_product<S, L, Fused>(acc + kCa * L, v_sigma, S(0.5) * dx * dx);
+            add_product<S, L, Fused>(acc + kCb * L, v_sigma, dx * dy);
+            add_product<S, L, Fused>(acc + kCc * L, v_sigma, V{} + S(0.5) * dy * dy);
+            add_product<S, L, Fused>(acc + kMx * L, -v_sigma, mul_add<Fused>(V{} + e.b, V{} + dy, e.a * dx));
+            add_product<S, L, Fused>(acc + kMy * L, -v_sigma, mul_add<Fused>(V{} + e.c, V{} + dy, e.b * dx));
           }
           scratch.touched[kb] = 1;
         }
@@ -184,11 +186,11 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
 }
 
 template <bool GEOM>
-COKO_TARGET_AVX2 void bwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
+COKO_TARGET_AVX2_FMA void bwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
                                      const CompositeParams& p, BwdScratch<float>& scratch, const float* final_T,
                                      const int32_t* last, const float* v_rgb, const float* v_depth,
                                      const float* v_alpha, float* slots) {
-  bwd_tile<float, kLanes, GEOM>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
+  bwd_tile<float, kLanes, GEOM, true>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
 }
 
 // Portable variant: vectors of kLanes floats (SSE2 pairs), or scalars for float64.
@@ -196,7 +198,7 @@ template <typename S, bool GEOM>
 void bwd_tile_generic(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
                       BwdScratch<S>& scratch, const S* final_T, const int32_t* last,
                       const S* v_rgb, const S* v_depth, const S* v_alpha, S* slots) {
-  bwd_tile<S, lanes_for<S>(), GEOM>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
+  bwd_tile<S, lanes_for<S>(), GEOM, false>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
 }
 
 }  // namespace

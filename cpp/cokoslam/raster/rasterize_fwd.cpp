@@ -1,9 +1,10 @@
 // no-math-errno makes each lane's sqrt one instruction (lanes.hpp), no-trapping-math lets GCC
 // keep the scalar float64 selects branch-free. Neither option changes a computed value (FP
-// exception flags and errno are never read). The pragma comes first so that every inline
+// exception flags and errno are never read). fp-contract=off: multiply-adds are fused only where
+// the source says so (mul_add), identically in the forward and the backward kernel. The pragma comes first so that every inline
 // function of this file sees the same setting.
 #if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC optimize("no-trapping-math", "no-math-errno")
+#pragma GCC optimize("no-trapping-math", "no-math-errno", "fp-contract=off")
 // 32-byte lane vectors in the portable build draw ABI notes; they never cross an ABI boundary.
 #pragma GCC diagnostic ignored "-Wpsabi"
 #endif
@@ -35,7 +36,7 @@ struct FwdScratch {
 // footprint meets it, with its state in registers, and stops once all its pixels are done. The
 // tile is walked in batches (TileBatch); the chunks keep their state between batches, and the
 // tile stops gathering when every chunk is done.
-template <typename S, int L>
+template <typename S, int L, bool Fused>
 COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
                           FwdScratch<S>& scratch, S* out_rgb, S* out_depth, S* out_alpha, S* out_T, int32_t* out_last) {
   using LN = Lanes<S, L>;
@@ -82,16 +83,16 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
         for (int j = 0; j < n; ++j) {
           const int kb = entries[j];
           const Splat<S>& e = batch.sp[kb];
-          const V alpha = rule.template eval<L>(e.a, e.b, e.c, e.op, px - e.mx, S(v) - e.my).alpha;
+          const V alpha = rule.template eval<L, Fused>(e.a, e.b, e.c, e.op, px - e.mx, S(v) - e.my).alpha;
           const auto use = (u >= lo[kb]) & (u <= hi[kb]) & mask_not(done) & rule.counts(alpha);
           const V t_next = rule.next_T(T, alpha);
           const auto stop = use & rule.stops(t_next);
           const auto add = use & mask_not(stop);
           const V w = select(add, alpha * T, V{});
-          cr += w * e.cr;
-          cg += w * e.cg;
-          cb += w * e.cb;
-          dep += w * e.z;
+          cr = mul_add<Fused>(w, V{} + e.cr, cr);
+          cg = mul_add<Fused>(w, V{} + e.cg, cg);
+          cb = mul_add<Fused>(w, V{} + e.cb, cb);
+          dep = mul_add<Fused>(w, V{} + e.z, dep);
           acc += w;
           T = select(add, t_next, T);
           last = select(add, I{} + (b0 + kb), last);
@@ -127,17 +128,17 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   }
 }
 
-COKO_TARGET_AVX2 void fwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
+COKO_TARGET_AVX2_FMA void fwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
                                      const CompositeParams& p, FwdScratch<float>& scratch, float* out_rgb,
                                      float* out_depth, float* out_alpha, float* out_T, int32_t* out_last) {
-  fwd_tile<float, kLanes>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T, out_last);
+  fwd_tile<float, kLanes, true>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T, out_last);
 }
 
 // Portable variant: SSE2 vectors of floats, or scalars for float64.
 template <typename S>
 void fwd_tile_generic(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
                       FwdScratch<S>& scratch, S* out_rgb, S* out_depth, S* out_alpha, S* out_T, int32_t* out_last) {
-  fwd_tile<S, sizeof(S) == 4 ? kPortableLanes : 1>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T,
+  fwd_tile<S, sizeof(S) == 4 ? kPortableLanes : 1, false>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T,
                                                    out_last);
 }
 

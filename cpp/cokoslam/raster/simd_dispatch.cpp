@@ -9,7 +9,7 @@ std::atomic<bool> g_simd_enabled{true};
 
 bool cpu_has_avx2() {
 #if COKO_HAVE_AVX2_VARIANT
-  static const bool has = __builtin_cpu_supports("avx2");
+  static const bool has = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
   return has;
 #else
   return false;
