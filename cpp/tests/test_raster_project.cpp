@@ -4,8 +4,10 @@
 
 #include <cmath>
 #include <random>
+#include <vector>
 
 #include "cokoslam/core/quaternion.hpp"
+#include "cokoslam/raster/project_lanes.hpp"
 #include "cokoslam/raster/project_math.hpp"
 
 using coko::raster::CameraConsts;
@@ -136,4 +138,63 @@ TEST(RasterProject, ClampedJacobianIsUsedOffScreen) {
   EXPECT_TRUE(st.clamp_x);
   EXPECT_DOUBLE_EQ(st.ux, cc.lim_x_pos);
   EXPECT_NEAR(cc.lim_x_pos, (40 - 0.5 - 19) / 50.0 + 0.3 * 20 / 50.0, 1e-7);
+}
+
+// project_lanes gives every lane the bits project_one gives that Gaussian: visible ones in front,
+// behind and beside the camera, clamped Jacobians, zero and unnormalised quaternions, tiny and
+// huge scales, and a remainder shorter than a lane group.
+template <int L>
+void expect_lanes_match_scalar(const char* what) {
+  SCOPED_TRACE(what);
+  const CameraConsts<float> cc(make_camera(true), 0.3);
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<float> u(-1.f, 1.f);
+  const int n = 64 * L;
+  std::vector<float> means(3 * n), quats(4 * n), scales(3 * n);
+  for (int i = 0; i < n; ++i) {
+    means[3 * i] = 3.f * u(rng), means[3 * i + 1] = 3.f * u(rng), means[3 * i + 2] = 6.f * u(rng) + 4.f;
+    for (int k = 0; k < 4; ++k) quats[4 * i + k] = (i % 17 == 3) ? 0.f : 2.f * u(rng);
+    const float base = (i % 13 == 5) ? 40.f : (i % 11 == 2 ? 1e-4f : 0.2f);
+    for (int k = 0; k < 3; ++k) scales[3 * i + k] = base * (1.1f + u(rng));
+  }
+  int visible = 0, culled = 0;
+  for (int i0 = 0; i0 + L <= n; i0 += L) {
+    coko::raster::ProjectLanes<L> lanes;
+    coko::raster::project_lanes<L>(cc, &means[3 * i0], &quats[4 * i0], &scales[3 * i0], lanes);
+    for (int l = 0; l < L; ++l) {
+      const int i = i0 + l;
+      ProjectState<float> st;
+      const bool ok = project_one(cc, &means[3 * i], &quats[4 * i], &scales[3 * i], st);
+      ASSERT_EQ(lanes.radius[l], ok ? st.radius : 0) << "Gaussian " << i;
+      if (!ok) {
+        ++culled;
+        continue;
+      }
+      ++visible;
+      ProjectState<float> got;
+      lanes.extract(l, got);
+      for (int k = 0; k < 2; ++k) ASSERT_EQ(got.mean2d[k], st.mean2d[k]) << "Gaussian " << i;
+      for (int k = 0; k < 3; ++k) ASSERT_EQ(got.conic[k], st.conic[k]) << "Gaussian " << i;
+      for (int k = 0; k < 3; ++k) ASSERT_EQ(got.t[k], st.t[k]) << "Gaussian " << i;
+      for (int k = 0; k < 9; ++k) {
+        ASSERT_EQ(got.R[k], st.R[k]) << "Gaussian " << i;
+        ASSERT_EQ(got.M[k], st.M[k]) << "Gaussian " << i;
+        ASSERT_EQ(got.V[k], st.V[k]) << "Gaussian " << i;
+      }
+      for (int k = 0; k < 4; ++k) ASSERT_EQ(got.qn[k], st.qn[k]) << "Gaussian " << i;
+      ASSERT_EQ(got.qnorm, st.qnorm);
+      ASSERT_EQ(got.clamp_x, st.clamp_x);
+      ASSERT_EQ(got.clamp_y, st.clamp_y);
+      ASSERT_EQ(got.ux, st.ux);
+      ASSERT_EQ(got.uy, st.uy);
+      ASSERT_EQ(got.det, st.det);
+    }
+  }
+  EXPECT_GT(visible, n / 8);
+  EXPECT_GT(culled, n / 8);
+}
+
+TEST(RasterProject, LanesGiveTheScalarBits) {
+  expect_lanes_match_scalar<4>("4 lanes");
+  expect_lanes_match_scalar<8>("8 lanes");
 }

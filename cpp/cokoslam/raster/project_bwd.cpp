@@ -1,10 +1,96 @@
+// See project.cpp for these options.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("no-trapping-math", "no-math-errno", "fp-contract=off")
+#pragma GCC diagnostic ignored "-Wpsabi"
+#endif
 #include <omp.h>
 
+#include <algorithm>
+#include <type_traits>
+
 #include "cokoslam/raster/project.hpp"
+#include "cokoslam/raster/project_lanes.hpp"
 #include "cokoslam/raster/project_math.hpp"
+#include "cokoslam/raster/simd_dispatch.hpp"
 #include "cokoslam/raster/threads.hpp"
 
 namespace coko::raster {
+
+namespace {
+
+template <typename scalar_t>
+struct VjpArgs {
+  const scalar_t *means, *quats, *scales;
+  const int32_t* radii;
+  const scalar_t *v_means2d, *v_conics, *v_depths;
+  scalar_t *v_means, *v_quats, *v_scales;
+};
+
+template <typename scalar_t>
+COKO_INLINE void zero_grads(const VjpArgs<scalar_t>& a, int64_t i) {
+  for (int k = 0; k < 3; ++k) a.v_means[3 * i + k] = a.v_scales[3 * i + k] = 0;
+  for (int k = 0; k < 4; ++k) a.v_quats[4 * i + k] = 0;
+}
+
+template <typename scalar_t>
+COKO_INLINE void vjp_one(const CameraConsts<scalar_t>& cc, const VjpArgs<scalar_t>& a, const ProjectState<scalar_t>& st,
+                         int64_t i) {
+  project_one_vjp(cc, a.scales + 3 * i, st, a.v_means2d + 2 * i, a.v_conics + 3 * i, a.v_depths[i], a.v_means + 3 * i,
+                  a.v_quats + 4 * i, a.v_scales + 3 * i);
+}
+
+// Gaussians [i0, i1): the forward state recomputed one at a time; radii decide visibility so both
+// passes agree exactly.
+template <typename scalar_t>
+COKO_INLINE void backward_range_scalar(const CameraConsts<scalar_t>& cc, const VjpArgs<scalar_t>& a, int64_t i0,
+                                       int64_t i1) {
+  for (int64_t i = i0; i < i1; ++i) {
+    ProjectState<scalar_t> st;
+    if (a.radii[i] > 0 && project_one(cc, a.means + 3 * i, a.quats + 4 * i, a.scales + 3 * i, st))
+      vjp_one(cc, a, st, i);
+    else
+      zero_grads(a, i);
+  }
+}
+
+// Float Gaussians [i0, i1): the state recomputed L at a time (project_lanes, the same bits), the
+// VJP one visible Gaussian at a time.
+template <int L>
+COKO_INLINE void backward_range_lanes(const CameraConsts<float>& cc, const VjpArgs<float>& a, int64_t i0,
+                                      int64_t i1) {
+  int64_t i = i0;
+  for (; i + L <= i1; i += L) {
+    bool any = false;
+    for (int l = 0; l < L; ++l) any = any || a.radii[i + l] > 0;
+    if (!any) {
+      for (int l = 0; l < L; ++l) zero_grads(a, i + l);
+      continue;
+    }
+    ProjectLanes<L> lanes;
+    project_lanes<L>(cc, a.means + 3 * i, a.quats + 4 * i, a.scales + 3 * i, lanes);
+    for (int l = 0; l < L; ++l) {
+      if (a.radii[i + l] > 0 && lanes.radius[l] > 0) {
+        ProjectState<float> st;
+        lanes.extract(l, st);
+        vjp_one(cc, a, st, i + l);
+      } else {
+        zero_grads(a, i + l);
+      }
+    }
+  }
+  backward_range_scalar(cc, a, i, i1);
+}
+
+COKO_TARGET_AVX2 void backward_range_avx2(const CameraConsts<float>& cc, const VjpArgs<float>& a, int64_t i0,
+                                          int64_t i1) {
+  backward_range_lanes<kLanes>(cc, a, i0, i1);
+}
+
+void backward_range_portable(const CameraConsts<float>& cc, const VjpArgs<float>& a, int64_t i0, int64_t i1) {
+  backward_range_lanes<kPortableLanes>(cc, a, i0, i1);
+}
+
+}  // namespace
 
 template <typename scalar_t>
 void project_backward(const scalar_t* means, const scalar_t* quats, const scalar_t* scales, const int32_t* radii,
@@ -13,16 +99,20 @@ void project_backward(const scalar_t* means, const scalar_t* quats, const scalar
                       scalar_t* v_scales, int num_threads) {
   num_threads = threads_for(n, 4096, num_threads);
   const CameraConsts<scalar_t> cc(cam, eps2d);
+  const VjpArgs<scalar_t> a{means, quats, scales, radii, v_means2d, v_conics, v_depths, v_means, v_quats, v_scales};
+  constexpr int64_t kBlock = 256;  // as in project_forward
+  const int64_t n_blocks = (n + kBlock - 1) / kBlock;
+  const bool avx2 = use_avx2();
 #pragma omp parallel for num_threads(num_threads) schedule(static)
-  for (int64_t i = 0; i < n; ++i) {
-    ProjectState<scalar_t> st;
-    // Recompute the forward state; radii decide visibility so both passes agree exactly.
-    if (radii[i] > 0 && project_one(cc, means + 3 * i, quats + 4 * i, scales + 3 * i, st)) {
-      project_one_vjp(cc, scales + 3 * i, st, v_means2d + 2 * i, v_conics + 3 * i, v_depths[i], v_means + 3 * i,
-                      v_quats + 4 * i, v_scales + 3 * i);
+  for (int64_t b = 0; b < n_blocks; ++b) {
+    const int64_t i0 = b * kBlock, i1 = std::min(n, i0 + kBlock);
+    if constexpr (std::is_same_v<scalar_t, float>) {
+      if (avx2)
+        backward_range_avx2(cc, a, i0, i1);
+      else
+        backward_range_portable(cc, a, i0, i1);
     } else {
-      for (int k = 0; k < 3; ++k) v_means[3 * i + k] = v_scales[3 * i + k] = 0;
-      for (int k = 0; k < 4; ++k) v_quats[4 * i + k] = 0;
+      backward_range_scalar(cc, a, i0, i1);
     }
   }
 }
