@@ -1,5 +1,10 @@
-// Projection math (cokoslam/raster/project_math.hpp): known Gaussians, culling, and the VJP
-// against central finite differences.
+// Projection math (cokoslam/raster/project_math.hpp): known Gaussians, culling, the VJP against
+// central finite differences, and the float lanes (project_lanes.hpp) against the scalar code.
+// As in project.cpp: no fused multiply-adds, so the scalar and lane code here round alike.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("fp-contract=off")
+#pragma GCC diagnostic ignored "-Wpsabi"
+#endif
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -197,4 +202,49 @@ void expect_lanes_match_scalar(const char* what) {
 TEST(RasterProject, LanesGiveTheScalarBits) {
   expect_lanes_match_scalar<4>("4 lanes");
   expect_lanes_match_scalar<8>("8 lanes");
+}
+
+// project_lanes_vjp gives every visible lane the bits project_one_vjp gives that Gaussian.
+template <int L>
+void expect_lanes_vjp_match_scalar(const char* what) {
+  SCOPED_TRACE(what);
+  const CameraConsts<float> cc(make_camera(true), 0.3);
+  std::mt19937 rng(11);
+  std::uniform_real_distribution<float> u(-1.f, 1.f);
+  const int n = 64 * L;
+  std::vector<float> means(3 * n), quats(4 * n), scales(3 * n), v_m2(2 * n), v_c(3 * n), v_d(n);
+  for (int i = 0; i < n; ++i) {
+    means[3 * i] = 3.f * u(rng), means[3 * i + 1] = 3.f * u(rng), means[3 * i + 2] = 6.f * u(rng) + 4.f;
+    for (int k = 0; k < 4; ++k) quats[4 * i + k] = (i % 17 == 3) ? 0.f : 2.f * u(rng);
+    for (int k = 0; k < 3; ++k) scales[3 * i + k] = 0.2f * (1.1f + u(rng));
+    for (int k = 0; k < 2; ++k) v_m2[2 * i + k] = u(rng);
+    for (int k = 0; k < 3; ++k) v_c[3 * i + k] = u(rng);
+    v_d[i] = u(rng);
+  }
+  int checked = 0, clamped = 0;
+  for (int i0 = 0; i0 + L <= n; i0 += L) {
+    coko::raster::ProjectLanes<L> lanes;
+    coko::raster::project_lanes<L>(cc, &means[3 * i0], &quats[4 * i0], &scales[3 * i0], lanes);
+    typename coko::raster::ProjectLanes<L>::V vm[3], vq[4], vs[3];
+    coko::raster::project_lanes_vjp<L>(cc, &scales[3 * i0], lanes, &v_m2[2 * i0], &v_c[3 * i0], &v_d[i0], vm, vq, vs);
+    for (int l = 0; l < L; ++l) {
+      const int i = i0 + l;
+      ProjectState<float> st;
+      if (!project_one(cc, &means[3 * i], &quats[4 * i], &scales[3 * i], st)) continue;
+      float em[3], eq[4], es[3];
+      project_one_vjp(cc, &scales[3 * i], st, &v_m2[2 * i], &v_c[3 * i], v_d[i], em, eq, es);
+      for (int k = 0; k < 3; ++k) ASSERT_EQ(vm[k][l], em[k]) << "Gaussian " << i;
+      for (int k = 0; k < 4; ++k) ASSERT_EQ(vq[k][l], eq[k]) << "Gaussian " << i;
+      for (int k = 0; k < 3; ++k) ASSERT_EQ(vs[k][l], es[k]) << "Gaussian " << i;
+      ++checked;
+      clamped += st.clamp_x || st.clamp_y;
+    }
+  }
+  EXPECT_GT(checked, n / 8);
+  EXPECT_GT(clamped, 0);
+}
+
+TEST(RasterProject, LanesVjpGivesTheScalarBits) {
+  expect_lanes_vjp_match_scalar<4>("4 lanes");
+  expect_lanes_vjp_match_scalar<8>("8 lanes");
 }

@@ -53,11 +53,12 @@ COKO_INLINE void backward_range_scalar(const CameraConsts<scalar_t>& cc, const V
   }
 }
 
-// Float Gaussians [i0, i1): the state recomputed L at a time (project_lanes, the same bits), the
-// VJP one visible Gaussian at a time.
+// Float Gaussians [i0, i1) L at a time: the state recomputed (project_lanes) and the VJP
+// (project_lanes_vjp), the same bits as backward_range_scalar.
 template <int L>
 COKO_INLINE void backward_range_lanes(const CameraConsts<float>& cc, const VjpArgs<float>& a, int64_t i0,
                                       int64_t i1) {
+  using V = typename ProjectLanes<L>::V;
   int64_t i = i0;
   for (; i + L <= i1; i += L) {
     bool any = false;
@@ -66,16 +67,17 @@ COKO_INLINE void backward_range_lanes(const CameraConsts<float>& cc, const VjpAr
       for (int l = 0; l < L; ++l) zero_grads(a, i + l);
       continue;
     }
-    ProjectLanes<L> lanes;
-    project_lanes<L>(cc, a.means + 3 * i, a.quats + 4 * i, a.scales + 3 * i, lanes);
+    ProjectLanes<L> st;
+    project_lanes<L>(cc, a.means + 3 * i, a.quats + 4 * i, a.scales + 3 * i, st);
+    V v_mean[3], v_quat[4], v_scale[3];
+    project_lanes_vjp<L>(cc, a.scales + 3 * i, st, a.v_means2d + 2 * i, a.v_conics + 3 * i, a.v_depths + i, v_mean,
+                         v_quat, v_scale);
     for (int l = 0; l < L; ++l) {
-      if (a.radii[i + l] > 0 && lanes.radius[l] > 0) {
-        ProjectState<float> st;
-        lanes.extract(l, st);
-        vjp_one(cc, a, st, i + l);
-      } else {
-        zero_grads(a, i + l);
-      }
+      const int64_t g = i + l;
+      const bool visible = a.radii[g] > 0 && st.radius[l] > 0;
+      for (int k = 0; k < 3; ++k) a.v_means[3 * g + k] = visible ? v_mean[k][l] : 0.0f;
+      for (int k = 0; k < 3; ++k) a.v_scales[3 * g + k] = visible ? v_scale[k][l] : 0.0f;
+      for (int k = 0; k < 4; ++k) a.v_quats[4 * g + k] = visible ? v_quat[k][l] : 0.0f;
     }
   }
   backward_range_scalar(cc, a, i, i1);

@@ -130,6 +130,88 @@ COKO_INLINE void project_lanes(const CameraConsts<float>& cam, const float* mean
   st.radius = select(ok, Lanes<float, L>::to_int(r), I{});
 }
 
+
+// project_one_vjp for L Gaussians whose state project_lanes computed: the same operations in the
+// same order (so the same bits), with masks for its branches. Lanes whose Gaussian is culled get
+// values that callers must not use.
+template <int L>
+COKO_INLINE void project_lanes_vjp(const CameraConsts<float>& cam, const float* scales, const ProjectLanes<L>& st,
+                                   const float* v_mean2d, const float* v_conic, const float* v_depth,
+                                   typename ProjectLanes<L>::V v_mean[3], typename ProjectLanes<L>::V v_quat[4],
+                                   typename ProjectLanes<L>::V v_scale[3]) {
+  using V = typename ProjectLanes<L>::V;
+  V sc[3], vm2[2], vc[3], vd;
+  for (int l = 0; l < L; ++l) {
+    for (int k = 0; k < 3; ++k) sc[k][l] = scales[3 * l + k], vc[k][l] = v_conic[3 * l + k];
+    for (int k = 0; k < 2; ++k) vm2[k][l] = v_mean2d[2 * l + k];
+    vd[l] = v_depth[l];
+  }
+  const V zero{};
+  const V x = st.t[0], y = st.t[1], z = st.t[2];
+  const V a = st.conic[0], b = st.conic[1], c = st.conic[2];
+  const V ga = vc[0], gb = 0.5f * vc[1], gc = vc[2];
+  const V k00 = a * ga + b * gb, k01 = a * gb + b * gc, k10 = b * ga + c * gb, k11 = b * gb + c * gc;
+  const V g_p = -(k00 * a + k01 * b);
+  const V g_q = -(k00 * b + k01 * c);
+  const V g_s = -(k10 * b + k11 * c);
+
+  const V J[6] = {st.j00, zero, st.j02, zero, st.j11, st.j12};
+  const V G2[4] = {g_p, g_q, g_q, g_s};
+  V GJ[6];
+  for (int r = 0; r < 2; ++r)
+    for (int k = 0; k < 3; ++k) GJ[3 * r + k] = G2[2 * r] * J[k] + G2[2 * r + 1] * J[3 + k];
+  V v_V[9];
+  for (int i = 0; i < 3; ++i)
+    for (int k = 0; k < 3; ++k) v_V[3 * i + k] = J[i] * GJ[k] + J[3 + i] * GJ[3 + k];
+  V v_J[6];
+  for (int r = 0; r < 2; ++r)
+    for (int k = 0; k < 3; ++k)
+      v_J[3 * r + k] = 2 * (GJ[3 * r] * st.V3[k] + GJ[3 * r + 1] * st.V3[3 + k] + GJ[3 * r + 2] * st.V3[6 + k]);
+
+  V v_t[3] = {zero, zero, vd};
+  const V iz = 1.0f / z, iz2 = iz * iz;
+  v_t[0] += vm2[0] * cam.fx * iz;
+  v_t[1] += vm2[1] * cam.fy * iz;
+  v_t[2] -= (vm2[0] * cam.fx * x + vm2[1] * cam.fy * y) * iz2;
+  v_t[2] -= v_J[0] * cam.fx * iz2 + v_J[4] * cam.fy * iz2;
+  v_t[2] += v_J[2] * cam.fx * st.ux * iz2;
+  v_t[0] = select(st.clamp_x, v_t[0], v_t[0] - v_J[2] * cam.fx * iz2);
+  v_t[2] = select(st.clamp_x, v_t[2], v_t[2] + v_J[2] * cam.fx * x * iz2 * iz);
+  v_t[2] += v_J[5] * cam.fy * st.uy * iz2;
+  v_t[1] = select(st.clamp_y, v_t[1], v_t[1] - v_J[5] * cam.fy * iz2);
+  v_t[2] = select(st.clamp_y, v_t[2], v_t[2] + v_J[5] * cam.fy * y * iz2 * iz);
+  const float* W = cam.W;
+  for (int k = 0; k < 3; ++k) v_mean[k] = W[k] * v_t[0] + W[3 + k] * v_t[1] + W[6 + k] * v_t[2];
+
+  V Wv[9], tmp[9], v_Sigma[9], v_M[9];
+  for (int k = 0; k < 9; ++k) Wv[k] = zero + W[k];
+  mat3_mul_at(Wv, v_V, tmp);
+  mat3_mul(tmp, Wv, v_Sigma);
+  mat3_mul(v_Sigma, st.M, v_M);
+  for (int k = 0; k < 9; ++k) v_M[k] *= 2;
+  V G[9];
+  for (int r = 0; r < 3; ++r)
+    for (int cc = 0; cc < 3; ++cc) G[3 * r + cc] = v_M[3 * r + cc] * sc[cc];
+  for (int cc = 0; cc < 3; ++cc)
+    v_scale[cc] = v_M[cc] * st.R[cc] + v_M[3 + cc] * st.R[3 + cc] + v_M[6 + cc] * st.R[6 + cc];
+
+  // quat_to_rotmat_vjp (core/quaternion.hpp); a zero quaternion (qnorm 0) gets a zero gradient.
+  const V w = st.qn[0], qx = st.qn[1], qy = st.qn[2], qz = st.qn[3];
+  const V gw = 2 * (-qz * G[1] + qy * G[2] + qz * G[3] - qx * G[5] - qy * G[6] + qx * G[7]);
+  const V gx = 2 * (qy * G[1] + qz * G[2] + qy * G[3] - 2 * qx * G[4] - w * G[5] + qz * G[6] + w * G[7] -
+                    2 * qx * G[8]);
+  const V gy = 2 * (-2 * qy * G[0] + qx * G[1] + w * G[2] + qx * G[3] + qz * G[5] - w * G[6] + qz * G[7] -
+                    2 * qy * G[8]);
+  const V gz = 2 * (-2 * qz * G[0] - w * G[1] + qx * G[2] + w * G[3] - 2 * qz * G[4] + qy * G[5] + qx * G[6] +
+                    qy * G[7]);
+  const V dot = w * gw + qx * gx + qy * gy + qz * gz;
+  const auto zero_norm = ~(st.qnorm > 0.0f);
+  v_quat[0] = select(zero_norm, zero, (gw - w * dot) / st.qnorm);
+  v_quat[1] = select(zero_norm, zero, (gx - qx * dot) / st.qnorm);
+  v_quat[2] = select(zero_norm, zero, (gy - qy * dot) / st.qnorm);
+  v_quat[3] = select(zero_norm, zero, (gz - qz * dot) / st.qnorm);
+}
+
 }  // namespace coko::raster
 
 #if defined(__GNUC__) && !defined(__clang__)
