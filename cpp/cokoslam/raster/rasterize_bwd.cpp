@@ -187,9 +187,9 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
 
 template <bool GEOM>
 COKO_TARGET_AVX2_FMA void bwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
-                                     const CompositeParams& p, BwdScratch<float>& scratch, const float* final_T,
-                                     const int32_t* last, const float* v_rgb, const float* v_depth,
-                                     const float* v_alpha, float* slots) {
+                                         const CompositeParams& p, BwdScratch<float>& scratch, const float* final_T,
+                                         const int32_t* last, const float* v_rgb, const float* v_depth,
+                                         const float* v_alpha, float* slots) {
   bwd_tile<float, kLanes, GEOM, true>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
 }
 

@@ -1,8 +1,8 @@
 // no-math-errno makes each lane's sqrt one instruction (lanes.hpp), no-trapping-math lets GCC
 // keep the scalar float64 selects branch-free. Neither option changes a computed value (FP
 // exception flags and errno are never read). fp-contract=off: multiply-adds are fused only where
-// the source says so (mul_add), identically in the forward and the backward kernel. The pragma comes first so that every inline
-// function of this file sees the same setting.
+// the source says so (mul_add), identically in the forward and the backward kernel. The pragma
+// comes first so that every inline function of this file sees the same setting.
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("no-trapping-math", "no-math-errno", "fp-contract=off")
 // 32-byte lane vectors in the portable build draw ABI notes; they never cross an ABI boundary.
@@ -129,8 +129,8 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
 }
 
 COKO_TARGET_AVX2_FMA void fwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
-                                     const CompositeParams& p, FwdScratch<float>& scratch, float* out_rgb,
-                                     float* out_depth, float* out_alpha, float* out_T, int32_t* out_last) {
+                                         const CompositeParams& p, FwdScratch<float>& scratch, float* out_rgb,
+                                         float* out_depth, float* out_alpha, float* out_T, int32_t* out_last) {
   fwd_tile<float, kLanes, true>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T, out_last);
 }
 
@@ -138,8 +138,8 @@ COKO_TARGET_AVX2_FMA void fwd_tile_avx2(int64_t t, const BinsView& bins, const S
 template <typename S>
 void fwd_tile_generic(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
                       FwdScratch<S>& scratch, S* out_rgb, S* out_depth, S* out_alpha, S* out_T, int32_t* out_last) {
-  fwd_tile<S, sizeof(S) == 4 ? kPortableLanes : 1, false>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T,
-                                                   out_last);
+  fwd_tile<S, sizeof(S) == 4 ? kPortableLanes : 1, false>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha,
+                                                          out_T, out_last);
 }
 
 }  // namespace
