@@ -10,7 +10,8 @@
 # into its own virtual environment OUT_DIR/<rev>/venv, which sees the repository's .venv for the
 # dependencies. COMMAND runs from the repository root with that environment's python first on PATH
 # ("python" in COMMAND is that interpreter); its stdout goes to OUT_DIR/<label>-<round>.out with
-# label "before" or "after".
+# label "before" or "after". `python benchmarks/ab_summary.py OUT_DIR` tabulates a benchmark's
+# --json outputs (best and median over the rounds, and the ratio).
 set -euo pipefail
 
 if [[ $# -lt 5 || "$4" != "--" ]]; then
