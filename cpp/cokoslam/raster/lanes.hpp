@@ -8,19 +8,13 @@
 #include <cstring>
 #include <type_traits>
 
+#include "cokoslam/raster/simd_dispatch.hpp"
+
 // Functions returning 32-byte vectors draw an ABI note in the portable build; they are all
 // inlined and never cross an ABI boundary.
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wpsabi"
-#endif
-
-// Every helper here is inlined into the kernel that calls it (which may be compiled for another
-// target than this header's default, simd_dispatch.hpp).
-#if defined(__GNUC__)
-#define COKO_LANES_INLINE inline __attribute__((always_inline))
-#else
-#define COKO_LANES_INLINE inline
 #endif
 
 namespace coko::raster {
@@ -132,7 +126,7 @@ inline M mask_not(M mask) {
 // fused multiply-add where the caller's target has FMA; the scalar version is what tests replay
 // the fused kernels with). Not fused: a multiply then an add, two roundings.
 template <bool Fused, typename V>
-COKO_LANES_INLINE V mul_add(V a, V b, V c) {
+COKO_INLINE V mul_add(V a, V b, V c) {
   if constexpr (!Fused) {
     return a * b + c;
   } else if constexpr (std::is_arithmetic_v<V>) {
@@ -149,7 +143,7 @@ COKO_LANES_INLINE V mul_add(V a, V b, V c) {
 // coefficients), about 1-2 ulp in float, with fused multiply-adds when Fused. No branches, so it
 // vectorises. float64 uses std::exp.
 template <typename S, int L, bool Fused = false>
-COKO_LANES_INLINE typename Lanes<S, L>::V exp_neg_lanes(typename Lanes<S, L>::V x) {
+COKO_INLINE typename Lanes<S, L>::V exp_neg_lanes(typename Lanes<S, L>::V x) {
   using LN = Lanes<S, L>;
   using V = typename LN::V;
   if constexpr (std::is_same_v<S, double>) {

@@ -28,7 +28,7 @@ struct ProjectLanes {
   V j00, j02, j11, j12, p, q, s, det, conic[3], mean2d[2];
   I radius;  // 0 = culled
 
-  // Lane l as project_one's state (for the scalar VJP).
+  // Lane l as project_one's state (the tests compare it field by field with project_one's).
   void extract(int l, ProjectState<float>& st) const {
     for (int k = 0; k < 4; ++k) st.qn[k] = qn[k][l];
     st.qnorm = qnorm[l];
