@@ -17,7 +17,7 @@ constexpr int kAcc = 36 + 6 + 2;  // H, g, cost, count
 
 // One Gaussian counted at the current pixel, front to back.
 struct Hit {
-  int32_t id;
+  int32_t id;  // index into the tile's gathered entries
   double alpha, T;  // its alpha and the transmittance in front of it
   double da_dmx, da_dmy;  // d alpha / d mean2d (0 where alpha is capped)
 };
@@ -55,23 +55,46 @@ inline double huber_cost(double r, double huber) {
   return ar <= huber ? 0.5 * r * r / huber : ar - 0.5 * huber;
 }
 
+// A tile's entries gathered in list order (front to back), so that the per-pixel loops read
+// contiguous memory: the splats are read in depth order, i.e. at random, and were the kernel's
+// main cost as cache misses (as were the pose rows when they sat in one array over all Gaussians).
 template <typename S>
-void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const double* jac, const CompositeParams& p,
-             const S* gt_rgb, const S* gt_depth, const PoseGNParams& gn, std::vector<int32_t>& spans,
-             std::vector<int32_t>& row_list, std::vector<Hit>& hits, double* acc) {
+struct GNTileEntries {
+  static constexpr int kPrefetch = 8;
+  std::vector<Splat<S>> sp;  // [count]
+  std::vector<double> jac;   // [count * 18]: ju, jv, jz of the entry (pose_rows)
+  std::vector<int32_t> spans, row_list;
+  std::vector<Hit> hits;
+};
+
+template <typename S>
+void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const S* means_cam, const CompositeParams& p,
+             const S* gt_rgb, const S* gt_depth, const PoseGNParams& gn, GNTileEntries<S>& te, double* acc) {
   const TileRect rect(t, p);
   const int64_t start = bins.tile_offsets[t];
   const int count = int(bins.tile_offsets[t + 1] - start);
   const int step = std::max(1, gn.pixel_step);
   const int x1 = rect.x0 + rect.w - 1, y1 = rect.y0 + rect.h - 1;
-  // Columns each entry covers in each row of the tile (the forward kernel's spans), and per row the
-  // entries that cover any of its columns, front to back.
+  // Columns each entry covers in each sampled row of the tile (the forward kernel's spans), and per
+  // row the entries that cover any of its columns, front to back; the pose rows of every entry
+  // that covers a sampled pixel.
+  std::vector<int32_t>& spans = te.spans;
+  std::vector<int32_t>& row_list = te.row_list;
   spans.resize(size_t(count) * rect.h * 2);
   row_list.resize(size_t(count) * rect.h);
+  if (te.sp.size() < size_t(count)) te.sp.resize(count), te.jac.resize(size_t(count) * 18);
+  const int32_t* ids = bins.tile_gauss + start;
   int row_len[256] = {};
   for (int j = 0; j < count; ++j) {
-    const Splat<S>& s = splats[bins.tile_gauss[start + j]];
+    if (j + GNTileEntries<S>::kPrefetch < count) {
+      const int32_t ahead = ids[j + GNTileEntries<S>::kPrefetch];
+      __builtin_prefetch(splats + ahead);
+      __builtin_prefetch(means_cam + 3 * size_t(ahead));
+    }
+    const int32_t id = ids[j];
+    const Splat<S>& s = te.sp[j] = splats[id];
     const int v0 = std::max(int(s.r0), rect.y0), v1 = std::min(int(s.r1), y1);
+    bool used = false;
     for (int v = v0; v <= v1; ++v) {
       if (v % step) continue;
       int32_t lo, hi;
@@ -81,8 +104,16 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const doub
       const size_t k = size_t(r) * count + row_len[r]++;
       row_list[k] = j;
       spans[2 * k] = lo, spans[2 * k + 1] = hi;
+      used = true;
+    }
+    if (used) {
+      double* J = te.jac.data() + size_t(j) * 18;
+      const S* X = means_cam + 3 * size_t(id);
+      pose_rows(double(X[0]), double(X[1]), double(X[2]), gn.fx, gn.fy, J, J + 6, J + 12);
     }
   }
+  const Splat<S>* tile_sp = te.sp.data();
+  std::vector<Hit>& hits = te.hits;
   // The shared rule (composite_alpha.hpp) in float64 even for float32 inputs (the sums run over
   // many pixels): for float32 the alphas are the float64 ones of the same splats, equal to the
   // forward's up to float32 rounding, not bit for bit.
@@ -98,8 +129,8 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const doub
       for (int q = 0; q < row_len[r]; ++q) {
         const int32_t* sj = spans.data() + 2 * (base + q);
         if (u < sj[0] || u > sj[1]) continue;
-        const int32_t id = bins.tile_gauss[start + row_list[base + q]];
-        const Splat<S>& e = splats[id];
+        const int32_t id = row_list[base + q];  // local: into tile_sp and te.jac
+        const Splat<S>& e = tile_sp[id];
         const double dx = double(u) - double(e.mx), dy = double(v) - double(e.my);
         const PixelAlpha<double, 1> pa = rule.eval<1>(double(e.a), double(e.b), double(e.c), double(e.op), dx, dy);
         const bool capped = !(pa.og < rule.alpha_max);
@@ -121,8 +152,8 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const doub
       double C[3] = {SC[0], SC[1], SC[2]}, D = 0.0;
       double Jc[3][6] = {}, Jd[6] = {};
       for (auto it = hits.rbegin(); it != hits.rend(); ++it) {
-        const Splat<S>& e = splats[it->id];
-        const double* J = jac + size_t(it->id) * 18;  // ju, jv, jz
+        const Splat<S>& e = tile_sp[it->id];
+        const double* J = te.jac.data() + size_t(it->id) * 18;  // ju, jv, jz
         const double inv = 1.0 / (1.0 - it->alpha);
         const double col[3] = {double(e.cr), double(e.cg), double(e.cb)};
         const double z = double(e.z), w = it->alpha * it->T;
@@ -167,25 +198,15 @@ void pose_normal_equations(const S* means_cam, const S* means2d, const S* conics
                            double* out_H, double* out_g, double* out_cost, int64_t* out_count, int num_threads) {
   std::vector<Splat<S>>& splats = reusable_buffer<Splat<S>, 2>();
   make_splats(means2d, conics, opacities, colors, depths, radii, n, p, num_threads, splats);
-  std::vector<double>& jac = reusable_buffer<double, 3>();
-  jac.resize(size_t(n) * 18);
-#pragma omp parallel for num_threads(threads_for(n, 8192, num_threads)) schedule(static)
-  for (int64_t g = 0; g < n; ++g) {
-    if (radii[g] <= 0) continue;
-    double* J = jac.data() + size_t(g) * 18;
-    pose_rows(double(means_cam[3 * g]), double(means_cam[3 * g + 1]), double(means_cam[3 * g + 2]), gn.fx, gn.fy, J,
-              J + 6, J + 12);
-  }
   const int64_t n_tiles = int64_t(tiles_x(p)) * tiles_y(p);
   // Per-tile sums, added in tile order afterwards: the result does not depend on the schedule.
   std::vector<double> tile_acc(size_t(n_tiles) * kAcc, 0.0);
 #pragma omp parallel num_threads(threads_for(bins.n_isect, 2048, num_threads))
   {
-    thread_local std::vector<int32_t> spans, row_list;
-    thread_local std::vector<Hit> hits;
+    thread_local GNTileEntries<S> entries;
 #pragma omp for schedule(dynamic, 1)
     for (int64_t t = 0; t < n_tiles; ++t)
-      gn_tile(t, bins, splats.data(), jac.data(), p, gt_rgb, gt_depth, gn, spans, row_list, hits, tile_acc.data() + t * kAcc);
+      gn_tile(t, bins, splats.data(), means_cam, p, gt_rgb, gt_depth, gn, entries, tile_acc.data() + t * kAcc);
   }
   double total[kAcc] = {};
   for (int64_t t = 0; t < n_tiles; ++t)
