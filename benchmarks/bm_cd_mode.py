@@ -20,10 +20,18 @@ Rows (server settings; "before" = the server before this benchmark's fix):
   cd-before, no carving / no refinement   the same with free-space carving / refinement off
   cd-before, rd's loops     the same merge on the rd store's loops and pose graph (registration held
                             fixed, so what is left is the merge)
-  cd-fix                    a cd submap's targets rendered from it together with the next submap of
-                            its agent, which holds what it dropped (ServerParams.cd_companions): the
-                            shipped server
+  cd, next submap           a cd submap's targets rendered from it together with the whole next
+                            submap of its agent, which holds what it dropped (the first fix)
+  cd, next submap, rd's loops   the same on rd's loops
+  cd-fix                    the shipped server: with only the next submap's Gaussians on the surface
+                            its anchor observed (its transmitted depth, the agent's own rule), which
+                            is what the submap dropped (ServerParams.cd_companion_surface)
   cd-fix, rd's loops        the same on rd's loops
+  cd, rd's loops, rd's targets   the cd content, refined and carved against the rd submaps' renders
+                            (which the server of a cd run does not have): what the targets cost
+  rd, cd's targets / rd, cd-fix's targets   the rd content against the targets of the cd store
+                            with the whole next submap / with the shipped rule
+  rd / cd, rd's loops, no refinement   the merged content alone (carving still on)
 
 A second table lists every proposed loop per registration (rd clouds, cd clouds) with its error
 against ground truth, the check for the part of the gap that is registration, not merge.
@@ -129,7 +137,21 @@ def main() -> int:
     from cokoslam.agent.agent import render_config
     from cokoslam.config.loader import load_config
     from cokoslam.evaluation.run_eval import _load_run_dataset, evaluate_run, read_store
-    from cokoslam.server.pipeline import ServerPipeline
+    import cokoslam.server.pipeline as pipeline_module
+    from cokoslam.server.pipeline import ServerPipeline, cd_companions
+
+    original_refine_targets = pipeline_module.refine_targets
+
+    def targets_from(store: list):  # noqa: ANN202
+        """refine_targets rendering each submap's targets from `store`'s message of the same node
+        (with that store's cd companions), whatever the merged content is."""
+        by_node = {(m.agent_id, m.submap_id): m for m in store}
+
+        def refine_targets(msgs, corrections, *args, companions=None, **kwargs):  # noqa: ANN001, ANN202, ARG001
+            swapped = [by_node[(m.agent_id, m.submap_id)] for m in msgs]  # companion_surface passes through
+            return original_refine_targets(swapped, corrections, *args, companions=cd_companions(swapped), **kwargs)
+
+        return refine_targets
 
     cfg = load_config(args.run / "config.yaml", args.overrides)
     ds = _load_run_dataset(cfg, args.dataset, args.run)
@@ -143,12 +165,28 @@ def main() -> int:
     # "cd" (the cd store's: the anchor's camera depth, coloured where the submap's render is confident).
     variants = {
         "rd": ("rd", "rd", {}),
-        "cd-before": ("cd", "cd", {"cd_companions": False}),
+        "cd-before": ("cd", "cd", {"cd_companions": False}),  # targets from each submap alone
         "cd-before, no carving": ("cd", "cd", {"cd_companions": False, "carve_margin_m": 0.0}),
         "cd-before, no refinement": ("cd", "cd", {"cd_companions": False, "refine_iterations": 0}),
         "cd-before, rd's loops": ("cd", "rd", {"cd_companions": False}),
+        "cd, next submap": ("cd", "cd", {"cd_companion_rule": "whole"}),
+        "cd, next submap, rd's loops": ("cd", "rd", {"cd_companion_rule": "whole"}),
+        "cd, next submap's anchor surface": ("cd", "cd", {"cd_companion_rule": "surface"}),
+        "cd, next submap's anchor surface, rd's loops": ("cd", "rd", {"cd_companion_rule": "surface"}),
+        "cd, next submap, rd's loops, mask": ("cd", "rd", {"cd_companion_rule": "mask"}),
+        "cd, next submap, rd's loops, no relative pose": ("cd", "rd", {"cd_companion_relative_pose": False}),
+        "rd, cd's targets, no relative pose": ("rd", "rd", {"targets": "cd", "cd_companion_relative_pose": False}),
         "cd-fix": ("cd", "cd", {}),
         "cd-fix, rd's loops": ("cd", "rd", {}),
+        # Which half of the merge a gap on rd's loops comes from: the content (the Gaussians the
+        # rule dropped, now drawn only by the next submap) or the targets (refinement and carving
+        # rendered from a cd submap with its companion instead of the whole submap). These rows
+        # render the targets from the other store; "targets" is read only by this script.
+        "cd, rd's loops, rd's targets": ("cd", "rd", {"targets": "rd"}),
+        "rd, cd's targets": ("rd", "rd", {"targets": "cd", "cd_companion_rule": "whole"}),
+        "rd, cd-fix's targets": ("rd", "rd", {"targets": "cd"}),
+        "rd, no refinement": ("rd", "rd", {"refine_iterations": 0}),
+        "cd, rd's loops, no refinement": ("cd", "rd", {"refine_iterations": 0}),
     }
     rows = list(variants) if args.rows is None else args.rows.split(";")
     results = []
@@ -168,11 +206,17 @@ def main() -> int:
         p = server.p
         e = dict(edits)
         refine = p.refine if "refine_iterations" not in e else dataclasses.replace(p.refine, iterations=e.pop("refine_iterations"))
+        targets = e.pop("targets", None)
         e = {k: v for k, v in e.items() if hasattr(p, k)}
         server.p = dataclasses.replace(p, refine=refine, **e)
         server.out_dir = dst
-        summary = server.finish()
-        server.p, server.submaps = p, registered
+        if targets is not None:
+            pipeline_module.refine_targets = targets_from(stores[targets])
+        try:
+            summary = server.finish()
+        finally:
+            pipeline_module.refine_targets = original_refine_targets
+            server.p, server.submaps = p, registered
         seconds = time.perf_counter() - t0
         metrics = evaluate_run(dst, args.dataset, progress=False, plots=False, report=False)
         r = metrics["render"]

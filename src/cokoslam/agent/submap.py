@@ -18,14 +18,13 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-import torch
 
 from cokoslam.agent.mapper import Keyframe
-from cokoslam.agent.rendering import render_gaussians
 from cokoslam.gaussians.model import GaussianModel
-from cokoslam.geometry.projection import backproject_valid, project
-from cokoslam.geometry.se3 import invert, transform_points
+from cokoslam.geometry.projection import backproject_valid
 from cokoslam.rasterizer import RasterSettings
+# The cd rule lives beside the rasterizer so that the server applies the same one (re-exported here).
+from cokoslam.rasterizer.visibility import COVISIBLE_MARGIN_M, covisible_with, visible_from  # noqa: F401
 from cokoslam.transport.messages import Mode, SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -63,44 +62,6 @@ def anchor_point_cloud(kf: Keyframe, intr: Intrinsics) -> np.ndarray:
     xyz = backproject_valid(depth, intr.K)
     rgb = kf.rgb.cpu().numpy()[v, u]
     return np.concatenate([xyz, rgb], 1).astype(np.float32)
-
-
-# A Gaussian is on the surface the next anchor observes when its centre is within this distance
-# (or 3 of its standard deviations, whichever is larger) of that frame's depth along the ray.
-COVISIBLE_MARGIN_M = 0.05
-
-
-@torch.no_grad()
-def visible_from(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, render_cfg: RasterSettings) -> torch.Tensor:
-    """[N] bool: Gaussians whose footprint lands in the image seen from T_wc (occlusion ignored)."""
-    viewmat = torch.as_tensor(invert(T_wc), dtype=model.dtype, device=model.device)
-    out = render_gaussians(model.means, model.quats, model.scales, model.opacities, model.colors, intr, viewmat, render_cfg)
-    return out.radii > 0
-
-
-@torch.no_grad()
-def covisible_with(model: GaussianModel, intr: Intrinsics, T_wc: np.ndarray, depth: np.ndarray, render_cfg: RasterSettings,
-                   margin: float = COVISIBLE_MARGIN_M) -> torch.Tensor:
-    """[N] bool: Gaussians the camera at T_wc actually sees: in its image (`visible_from`) and on the
-    surface its depth [H, W] observes at the centre's pixel, not hidden behind it.
-
-    Why not the frustum alone (the authors' rule): it also drops what the next anchor cannot see
-    (behind furniture, past its valid depth), which the next submap then never maps: measured on
-    the ablation's cd cells, merged PSNR 21.9 dB against 33.5 dB for rd."""
-    inside = visible_from(model, intr, T_wc, render_cfg).cpu().numpy()
-    cam = transform_points(model.means.detach().double().cpu().numpy(), invert(T_wc))
-    uv, z = project(cam, intr.K)
-    sigma = 3.0 * model.scales.detach().double().cpu().numpy().max(1)
-    on_surface = np.zeros(len(z), dtype=bool)
-    idx = np.flatnonzero(inside & (z > 1e-3))
-    if idx.size:
-        u = np.floor(uv[idx, 0] + 0.5).astype(np.int64)
-        v = np.floor(uv[idx, 1] + 0.5).astype(np.int64)
-        ok = (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
-        idx, u, v = idx[ok], u[ok], v[ok]
-        observed = depth[v, u]
-        on_surface[idx] = (observed > 0) & (np.abs(z[idx] - observed) <= np.maximum(margin, sigma[idx]))
-    return torch.from_numpy(on_surface).to(model.device)
 
 
 def finalize_submap(

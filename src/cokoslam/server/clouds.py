@@ -38,6 +38,7 @@ from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.projection import backproject_valid
 from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.rasterizer import RasterSettings
+from cokoslam.rasterizer.visibility import covisible_with
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -101,6 +102,18 @@ def decode_depth_png(png: bytes, depth_scale: float, intr: Intrinsics) -> np.nda
     if not depth_scale > 0:
         raise ValueError(f"depth_scale must be positive, got {depth_scale}")
     return raw.astype(np.float64) / depth_scale
+
+
+def anchor_surface(msg: SubmapMessage, render_cfg: RasterSettings) -> np.ndarray:
+    """[N] bool: the Gaussians of a `cd` submap on the surface its anchor's transmitted depth
+    observes (`covisible_with`, the agent's own rule): the region the previous submap of its agent
+    dropped before sending, as this submap mapped it again."""
+    if msg.mode != "cd" or msg.depth_png is None:
+        raise ValueError(f"submap ({msg.agent_id}, {msg.submap_id}): the anchor surface needs a cd submap with its depth PNG")
+    if msg.n_gaussians == 0:
+        return np.zeros(0, dtype=bool)
+    depth = decode_depth_png(msg.depth_png, msg.depth_scale, msg.intrinsics)
+    return covisible_with(submap_model(msg), msg.intrinsics, msg.anchor_pose, depth, render_cfg).cpu().numpy()
 
 
 def submap_colored_cloud(msg: SubmapMessage, render_cfg: RasterSettings | None = None, min_alpha: float = 0.9, views: int = 1,

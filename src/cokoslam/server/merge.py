@@ -28,6 +28,7 @@ once.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -38,11 +39,12 @@ import torch
 from tqdm import tqdm
 
 from cokoslam.rasterizer.pinhole import render_gaussians
-from cokoslam.gaussians.model import PARAM_NAMES, sh_to_rgb
+from cokoslam.gaussians.model import PARAM_NAMES, rgb_to_sh, sh_to_rgb
 from cokoslam.geometry.projection import project
 from cokoslam.geometry.se3 import invert, rotmat_to_quat_wxyz, transform_points
 from cokoslam.geometry.torch_ops import quat_multiply
 from cokoslam.rasterizer import RasterSettings
+from cokoslam.server.clouds import anchor_surface
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -173,14 +175,25 @@ def refine_targets(
     progress: bool = False,
     device: torch.device | str = "cpu",
     companions: dict[NodeId, list[NodeId]] | None = None,
+    companion_rule: str = "whole",
+    companion_relative_pose: bool = True,
 ) -> list[RefineView]:
     """Each included submap's own renders at its keyframes (agent frame), computed once, on `device`.
 
-    `companions[node]`: other submaps *of the same agent* (same agent frame, no correction needed)
+    `companions[node]`: other submaps *of the same agent* (the same agent frame)
     whose Gaussians are rendered together with the node's own for its targets. A `cd` submap was
     sent without the Gaussians the next submap's anchor sees (they live in that next submap), so
     alone it renders holes, or the surfaces behind them, at its own keyframes; `cd_companions`
-    gives each `cd` submap its successor (see BENCHMARKS.md, "cd mode")."""
+    gives each `cd` submap its successor (see BENCHMARKS.md, "cd mode"). `companion_rule`: "whole"
+    (the default) renders the whole companion; "surface" only its Gaussians on the surface its
+    anchor observed (`anchor_surface`: the region the node dropped, by the agent's own rule); "mask"
+    the whole companion, but leaves out of the target the pixels that owe more than half of their
+    alpha to the companion. Measured at the protocol, none of the three brings the merged map within 2 dB of
+    `rd` at the keyframes: a `cd` server does not have the node's own fit of what it dropped
+    (BENCHMARKS.md, "cd at the protocol"). With `companion_relative_pose` the companion is drawn
+    where the merge puts it relative to the node (their pose-graph corrections can differ)."""
+    if companion_rule not in ("whole", "surface", "mask"):
+        raise ValueError(f"refine_targets: companion_rule must be 'whole', 'surface' or 'mask', got {companion_rule!r}")
     views = []
     todo = [m for m in submaps if (m.agent_id, m.submap_id) in corrections]
     by_node = {(m.agent_id, m.submap_id): m for m in submaps}
@@ -191,15 +204,41 @@ def refine_targets(
         extra = [by_node[c] for c in (companions or {}).get(node, []) if c in by_node]
         if any(c.agent_id != msg.agent_id for c in extra):
             raise ValueError(f"refine_targets: companions of {node} must be submaps of agent {msg.agent_id} (same agent frame)")
-        if extra:
-            raw = {k: np.concatenate([np.asarray(raw[k], np.float32)] + [np.asarray(c.gaussians[k], np.float32) for c in extra], 0)
-                   for k in PARAM_NAMES}
-        p = _torch_params(raw, device)
+        own = msg.n_gaussians
         C = corrections[node]
+        if extra:
+            parts = [raw]
+            for c in extra:
+                part = c.gaussians
+                if companion_rule == "surface" and c.mode == "cd":
+                    keep = anchor_surface(c, render_cfg)
+                    part = {k: np.asarray(c.gaussians[k])[keep] for k in PARAM_NAMES}
+                # Where the merge puts the companion relative to this submap: the pose graph may
+                # correct two submaps of one agent differently (intra-agent loops), and a target
+                # that draws the companion where the merged map does not have it is blurred there.
+                C_c = corrections.get((c.agent_id, c.submap_id))
+                if companion_relative_pose and C_c is not None:
+                    part = transform_raw(part, invert(C) @ C_c)
+                parts.append(part)
+            raw = {k: np.concatenate([np.asarray(part[k], np.float32) for part in parts], 0) for k in PARAM_NAMES}
+        p = _torch_params(raw, device)
+        share_p = None
+        if extra and companion_rule == "mask":
+            # The same Gaussians, white where they are a companion's and black where the node's own:
+            # the red channel of their render is the companion's share of each pixel's alpha.
+            n = p["means"].shape[0]
+            white = torch.zeros(n, 3, device=device)
+            white[own:] = 1.0
+            share_p = dict(p, f_dc=rgb_to_sh(white))
+            black_cfg = dataclasses.replace(render_cfg, background=(0.0, 0.0, 0.0))
         for frame_index, T_wc in zip(msg.keyframe_ids.tolist(), msg.keyframe_poses):
-            out = _render(p, msg.intrinsics, torch.as_tensor(invert(T_wc), dtype=torch.float32, device=device), render_cfg)
+            vm = torch.as_tensor(invert(T_wc), dtype=torch.float32, device=device)
+            out = _render(p, msg.intrinsics, vm, render_cfg)
+            mask = out.alpha >= target_min_alpha
+            if share_p is not None:  # pixels the companion draws are its own views' to fit, not this view's
+                mask &= _render(share_p, msg.intrinsics, vm, black_cfg).rgb[..., 0] <= 0.5 * out.alpha
             viewmat = torch.as_tensor(invert(C @ T_wc), dtype=torch.float32, device=device)
-            views.append(RefineView(node, int(frame_index), msg.intrinsics, viewmat, out.rgb.clone(), out.depth.clone(), out.alpha >= target_min_alpha))
+            views.append(RefineView(node, int(frame_index), msg.intrinsics, viewmat, out.rgb.clone(), out.depth.clone(), mask))
             bar.update()
     bar.close()
     return views

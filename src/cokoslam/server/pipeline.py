@@ -102,6 +102,8 @@ class ServerParams:
     registration_method: str = schema_default(RegistrationConfig, "method")  # "global" | "icp_from_odometry" (the magic baseline)
     carve_margin_m: float = schema_default(MergeConfig, "carve_margin")  # merge: free-space carving margin (0 = off)
     cd_companions: bool = True  # merge: a cd submap's targets rendered with its agent's next submap (merge.refine_targets)
+    cd_companion_rule: str = "whole"  # whole | surface | mask (merge.refine_targets)
+    cd_companion_relative_pose: bool = True
 
 
 def server_params(cfg, refine_iterations: int | None = None, rd_views: int | None = None) -> ServerParams:
@@ -379,7 +381,8 @@ class ServerPipeline:
 
             t0 = time.perf_counter()
             views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress,
-                                   device=self.p.refine.device, companions=cd_companions(msgs) if self.p.cd_companions else None)
+                                   device=self.p.refine.device, companions=cd_companions(msgs) if self.p.cd_companions else None,
+                                   companion_rule=self.p.cd_companion_rule, companion_relative_pose=self.p.cd_companion_relative_pose)
             carved = 0
             if self.p.carve_margin_m > 0:
                 keep = carve_free_space(g, merged.source, merged.included, views, self.p.carve_margin_m, self.p.carve_relative_margin,
