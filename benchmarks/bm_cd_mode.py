@@ -21,22 +21,29 @@ Rows (server settings; "before" = the server before this benchmark's fix):
   cd-before, rd's loops     the same merge on the rd store's loops and pose graph (registration held
                             fixed, so what is left is the merge)
   cd, next submap           a cd submap's targets rendered from it together with the whole next
-                            submap of its agent, which holds what it dropped (the first fix)
+                            submap of its agent, which holds what it dropped, in the agent frame
+                            (the first fix)
   cd, next submap, rd's loops   the same on rd's loops
-  cd-fix                    the shipped server: with only the next submap's Gaussians on the surface
-                            its anchor observed (its transmitted depth, the agent's own rule), which
-                            is what the submap dropped (ServerParams.cd_companion_surface)
+  cd, next submap's anchor surface [, rd's loops]   only the next submap's Gaussians on the surface
+                            its anchor observed (its transmitted depth, the agent's own rule): what
+                            the submap dropped (ServerParams.cd_companion_rule = "surface")
+  cd, next submap, rd's loops, mask   the whole next submap, but the pixels that owe more than
+                            half of their alpha to it left out of the target ("mask")
+  cd-fix                    the shipped server: the whole next submap, drawn where the merge puts it
+                            relative to the submap (their pose-graph corrections differ by 0-2.3 cm)
   cd-fix, rd's loops        the same on rd's loops
   cd, rd's loops, rd's targets   the cd content, refined and carved against the rd submaps' renders
                             (which the server of a cd run does not have): what the targets cost
-  rd, cd's targets / rd, cd-fix's targets   the rd content against the targets of the cd store
-                            with the whole next submap / with the shipped rule
+  rd, cd's targets / rd, cd-fix's targets   the rd content against the targets of the cd store,
+                            without / with the relative pose
   rd / cd, rd's loops, no refinement   the merged content alone (carving still on)
 
 A second table lists every proposed loop per registration (rd clouds, cd clouds) with its error
 against ground truth, the check for the part of the gap that is registration, not merge.
 
-Usage (an rd run at the e2e test's budget, then this; ~10 min on a loaded 2-core machine):
+Usage (an rd run at the e2e test's budget, then this; ~10 min on a loaded 2-core machine; at the
+protocol, `coko demo --agents 2 --out runs/demo-2a` and then `... runs/demo-2a --out DIR --rows
+"rd;cd-fix;cd-fix, rd's loops;cd, rd's loops, rd's targets"`, ~5 min a row):
     coko synth /tmp/cdscene --agents 2 --frames 300 --size 160x120
     coko run synthetic --set dataset.path=/tmp/cdscene --set dataset.resize=null --set dataset.stride=3 \
         --set tracking.gn_pixel_step=2 --set merge.refine_iterations=100 --out /tmp/cdrun_rd
@@ -169,13 +176,12 @@ def main() -> int:
         "cd-before, no carving": ("cd", "cd", {"cd_companions": False, "carve_margin_m": 0.0}),
         "cd-before, no refinement": ("cd", "cd", {"cd_companions": False, "refine_iterations": 0}),
         "cd-before, rd's loops": ("cd", "rd", {"cd_companions": False}),
-        "cd, next submap": ("cd", "cd", {"cd_companion_rule": "whole"}),
-        "cd, next submap, rd's loops": ("cd", "rd", {"cd_companion_rule": "whole"}),
-        "cd, next submap's anchor surface": ("cd", "cd", {"cd_companion_rule": "surface"}),
-        "cd, next submap's anchor surface, rd's loops": ("cd", "rd", {"cd_companion_rule": "surface"}),
-        "cd, next submap, rd's loops, mask": ("cd", "rd", {"cd_companion_rule": "mask"}),
-        "cd, next submap, rd's loops, no relative pose": ("cd", "rd", {"cd_companion_relative_pose": False}),
-        "rd, cd's targets, no relative pose": ("rd", "rd", {"targets": "cd", "cd_companion_relative_pose": False}),
+        "cd, next submap": ("cd", "cd", {"cd_companion_relative_pose": False}),
+        "cd, next submap, rd's loops": ("cd", "rd", {"cd_companion_relative_pose": False}),
+        # (these two rows and the mask row: as first measured, before the relative pose)
+        "cd, next submap's anchor surface": ("cd", "cd", {"cd_companion_rule": "surface", "cd_companion_relative_pose": False}),
+        "cd, next submap's anchor surface, rd's loops": ("cd", "rd", {"cd_companion_rule": "surface", "cd_companion_relative_pose": False}),
+        "cd, next submap, rd's loops, mask": ("cd", "rd", {"cd_companion_rule": "mask", "cd_companion_relative_pose": False}),
         "cd-fix": ("cd", "cd", {}),
         "cd-fix, rd's loops": ("cd", "rd", {}),
         # Which half of the merge a gap on rd's loops comes from: the content (the Gaussians the
@@ -183,10 +189,10 @@ def main() -> int:
         # rendered from a cd submap with its companion instead of the whole submap). These rows
         # render the targets from the other store; "targets" is read only by this script.
         "cd, rd's loops, rd's targets": ("cd", "rd", {"targets": "rd"}),
-        "rd, cd's targets": ("rd", "rd", {"targets": "cd", "cd_companion_rule": "whole"}),
+        "rd, cd's targets": ("rd", "rd", {"targets": "cd", "cd_companion_relative_pose": False}),
         "rd, cd-fix's targets": ("rd", "rd", {"targets": "cd"}),
         "rd, no refinement": ("rd", "rd", {"refine_iterations": 0}),
-        "cd, rd's loops, no refinement": ("cd", "rd", {"refine_iterations": 0}),
+        "cd, rd's loops, no refinement": ("cd", "rd", {"refine_iterations": 0, "cd_companion_relative_pose": False}),
     }
     rows = list(variants) if args.rows is None else args.rows.split(";")
     results = []
