@@ -5,8 +5,9 @@ For each loop the server proposed (server.json), prints:
   keyframe's depth points that the other sees at a consistent depth (ground-truth poses, every 4th
   pixel, 5 % depth tolerance), and the best cosine similarity of the two submaps' keyframe
   descriptors (what loop detection saw);
-- what registration returned (from server.json): accepted or why not, fitness, colour agreement,
-  and how far its pose is from the true relative anchor pose;
+- what registration returned (from server.json): accepted or why not, the coarse stage and its
+  keypoint inliers, fitness, colour agreement, how far its pose is from the true relative anchor
+  pose, and an accepted loop's final weight in the robust pose graph;
 - with `--icp-from-truth`: ICP and the acceptance tests started at the true pose, on the server's
   own registration clouds: could the loop have been accepted at all? (fitness at the truth below
   registration.min_fitness: no);
@@ -131,7 +132,8 @@ def main() -> int:
     import torch
 
     print(f"{machine(torch.get_num_threads())}\n")
-    head = ["source", "target", "overlap", "descr. sim.", "accepted", "fitness", "colour", "pose error", "reason"]
+    head = ["source", "target", "overlap", "descr. sim.", "accepted", "coarse", "keypoint inliers", "fitness", "colour", "pose error",
+            "pose-graph weight", "reason"]
     if args.icp_from_truth:
         head += ["from truth: fitness", "colour", "accepted"]
     if args.color_weight > 0:
@@ -144,9 +146,11 @@ def main() -> int:
         T_true = invert(anchor[t]) @ anchor[s]
         err = pose_error(np.array(rec["T_target_source"]), T_true) if rec["T_target_source"] is not None else None
         colour = "-" if rec.get("color_agreement") is None else f"{rec['color_agreement']:.2f}"
+        weight = rec.get("robust_weight")  # the robust kernel's final weight of an accepted loop
         row = [str(s), str(t), f"{overlap(s, t):.2f}", f"{descriptor_similarity(s, t):.3f}", "yes" if rec["accepted"] else "no",
+               rec.get("coarse") or "-", "-" if rec.get("keypoint_inliers") is None else str(rec["keypoint_inliers"]),
                "-" if rec.get("fitness") is None else f"{rec['fitness']:.2f}", colour,
-               "-" if err is None else f"{err[0]:.1f} cm / {err[1]:.1f}°", rec["reason"]]
+               "-" if err is None else f"{err[0]:.1f} cm / {err[1]:.1f}°", "-" if weight is None else f"{weight:.3f}", rec["reason"]]
         if pipe is not None:
             (cs, col_s), (ct, col_t) = pipe.cloud(s), pipe.cloud(t)
             src, tgt, use_colors = _input_clouds(cs, ct, col_s, col_t)
