@@ -259,9 +259,9 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     # too few correspondences to pull in and stops in a nearby minimum.
     T = T_coarse.copy()
     icp = None
-    src_fine = tgt_fine = None
+    src_fine = tgt_fine = prev_voxel = None
     for factor, voxel in ((4.0, p.voxel_size / 2), (2.0, p.voxel_size / 2), (1.0, p.voxel_size / 4)):
-        if src_fine is None or voxel != prev_voxel:
+        if voxel != prev_voxel:
             src_fine, tgt_fine = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
             tgt_fine.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius, max_nn=30))
             prev_voxel = voxel
