@@ -476,9 +476,11 @@ def test_signed_agent_killed_and_resumed_resends_signed_copies_the_server_accept
     with ServerLink(endpoint, RUN, on_message=lambda key, data: heard.append((key, data))):  # listens, never acks
         agent = spawn(args, log)
         try:
-            while not checkpoint.exists():
+            # Kill once the submap is both checkpointed and heard: the publish is asynchronous, so
+            # a kill right after the checkpoint can lose it in flight (CI saw nothing heard once).
+            while not (checkpoint.exists() and any(key.endswith("/submap/0") for key, _ in list(heard))):
                 assert agent.poll() is None, log.read_text()[-3000:]
-                assert time.monotonic() - t0 < 120, "agent 0 never wrote a checkpoint"
+                assert time.monotonic() - t0 < 120, "agent 0 never wrote a checkpoint and sent its first submap"
                 time.sleep(0.05)
             agent.send_signal(signal.SIGKILL)
             agent.wait()
