@@ -124,8 +124,7 @@ def server_params(cfg, refine_iterations: int | None = None, rd_views: int | Non
 
 
 def cd_companions(msgs: list[SubmapMessage]) -> dict[NodeId, list[NodeId]]:
-    """{cd submap: [the next submap of its agent]}: where the Gaussians its finalisation dropped
-    (those the next anchor sees, agent/submap.py `covisible_with`) are, in the same agent frame."""
+    """{cd submap: [the next submap of its agent]}, which holds what the first dropped (rasterizer/visibility.py)."""
     nodes = {(m.agent_id, m.submap_id) for m in msgs}
     return {(m.agent_id, m.submap_id): [(m.agent_id, m.submap_id + 1)] for m in msgs
             if m.mode == "cd" and (m.agent_id, m.submap_id + 1) in nodes}
@@ -373,20 +372,19 @@ class ServerPipeline:
         with self._lock:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             res = self.solve()
-            msgs = [self.submaps[n] for n in sorted(self.submaps)]
+            msgs, p = [self.submaps[n] for n in sorted(self.submaps)], self.p
 
-            merged = merge_submaps(msgs, res.poses, self.p.merge_min_opacity, progress=self.progress)
+            merged = merge_submaps(msgs, res.poses, p.merge_min_opacity, progress=self.progress)
             self.timing["merge"] = merged.seconds
             g = merged.gaussians
 
             t0 = time.perf_counter()
-            views = refine_targets(msgs, merged.corrections, self.render_cfg, self.p.refine.target_min_alpha, progress=self.progress,
-                                   device=self.p.refine.device, companions=cd_companions(msgs) if self.p.cd_companions else None,
-                                   companion_rule=self.p.cd_companion_rule, companion_relative_pose=self.p.cd_companion_relative_pose)
+            views = refine_targets(msgs, merged.corrections, self.render_cfg, p.refine.target_min_alpha, progress=self.progress,
+                                   device=p.refine.device, companions=cd_companions(msgs) if p.cd_companions else None,
+                                   companion_rule=p.cd_companion_rule, companion_relative_pose=p.cd_companion_relative_pose)
             carved = 0
-            if self.p.carve_margin_m > 0:
-                keep = carve_free_space(g, merged.source, merged.included, views, self.p.carve_margin_m, self.p.carve_relative_margin,
-                                        self.p.carve_dedupe)
+            if p.carve_margin_m > 0:
+                keep = carve_free_space(g, merged.source, merged.included, views, p.carve_margin_m, p.carve_relative_margin, p.carve_dedupe)
                 carved = int((~keep).sum())
                 g = {k: v[keep] for k, v in g.items()}
                 log.info("merge: carved %d Gaussians floating in space other submaps saw as empty", carved)
