@@ -142,6 +142,10 @@ def test_finish_writes_the_run_outputs(scene, tmp_path):
     assert summary["loops_accepted"] == 1 and summary["loops_proposed"] == len(summary["loops"]) >= 1
     for rec in summary["loops"]:
         assert set(rec) >= {"source", "target", "score", "accepted", "reason", "fitness", "inlier_rmse", "robust_weight", "seconds"}
+        # an accepted loop's information is kept (benchmarks/bm_pose_graph.py re-solves from it), positive definite
+        assert (rec["information"] is None) != rec["accepted"]
+        if rec["accepted"]:
+            assert np.linalg.eigvalsh(np.array(rec["information"])).min() > 0
     assert set(summary["agent_to_merged"]) == {"0", "1"}
     assert close(np.array(summary["agent_to_merged"]["1"]), ORIGIN[1])
     assert close(np.array(summary["agent_to_merged"]["0"]), np.eye(4), 0.01, 0.01)

@@ -162,3 +162,23 @@ def test_pose_graph_moves_along_the_loops_strong_direction_only():
     # = the target's y: the pose moves along y and not along x.
     wrong = _anisotropic_graph("left")
     assert abs(wrong[1] - 0.1) < 0.01 and abs(wrong[0]) < 0.01, wrong
+
+
+def test_loop_error_floor_bounds_the_strong_directions_and_keeps_the_weak_ones():
+    # Registration's information: very confident in x (1 mm), weak in z (10 cm), rotations 0.001 rad.
+    sig = np.array([1e-3, 1e-3, 1e-3, 1e-3, 2e-2, 1e-1])
+    info = np.diag(sig**-2.0)
+    plain = PoseGraph().loop_information(info)
+    np.testing.assert_allclose(plain, info + 1e-6 * np.eye(6), rtol=1e-12)  # no floor: registration's alone
+    floored = PoseGraph(loop_sigma_rot=0.002, loop_sigma_trans=0.02).loop_information(info)
+    got = np.sqrt(np.diag(np.linalg.inv(floored)))
+    want = np.sqrt(sig**2 + np.array([0.002] * 3 + [0.02] * 3) ** 2)  # covariances add (diagonal case)
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert got[3] > 20 * sig[3] and got[5] < 1.05 * sig[5]  # the strong direction is bounded, the weak one barely moves
+
+
+def test_loop_error_floor_rejects_negative_sigmas():
+    import pytest
+
+    with pytest.raises(ValueError, match="loop"):
+        PoseGraph(loop_sigma_trans=-0.01)

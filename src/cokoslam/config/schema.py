@@ -235,6 +235,8 @@ class PoseGraphConfig(Section):
     kernel_scale: float = Field(1.0, gt=0)
     odometry_sigma_rot: float = Field(0.01, gt=0, description="radians")
     odometry_sigma_trans: float = Field(0.02, gt=0, description="metres")
+    loop_sigma_rot: float = Field(0.0, ge=0, description="radians: error floor added to each loop's ICP covariance (0 = ICP's alone)")
+    loop_sigma_trans: float = Field(0.0, ge=0, description="metres: the same for translation (server/pose_graph.py loop_information)")
     max_iterations: int = Field(100, ge=1)
 
 

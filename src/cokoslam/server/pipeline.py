@@ -29,7 +29,7 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -72,13 +72,15 @@ class LoopParams:
 @dataclass(frozen=True)
 @schema_defaults(PoseGraphConfig)
 class PoseGraphParams:
-    """The pose_graph.* keys (defaults: config/schema.py PoseGraphConfig)."""
+    """The pose_graph.* keys (defaults: config/schema.py PoseGraphConfig), PoseGraph's arguments by name."""
 
     robust_kernel: str
     kernel_scale: float
-    odometry_sigma_rot: float
-    odometry_sigma_trans: float
+    odometry_sigma_rot: float  # radians
+    odometry_sigma_trans: float  # metres
     max_iterations: int
+    loop_sigma_rot: float  # a floor on each loop's ICP covariance (server/pose_graph.py loop_information)
+    loop_sigma_trans: float
 
 
 @dataclass(frozen=True)
@@ -148,6 +150,7 @@ class LoopRecord:
     coarse: str | None = None  # "keypoints" or "fpfh": where registration's coarse pose came from
     keypoint_inliers: int | None = None
     relative_fitness: float | None = None  # keypoint poses: ICP fitness / the overlap the pose implies
+    information: np.ndarray | None = field(default=None, repr=False)  # [6, 6] registration's, as the LoopEdge gets it (accepted only)
 
     def to_json(self) -> dict:
         def num(x: float | None) -> float | None:
@@ -159,6 +162,7 @@ class LoopRecord:
             "robust_weight": num(self.robust_weight), "seconds": round(self.seconds, 4), "color_agreement": num(self.color_agreement),
             "T_target_source": None if self.T_target_source is None else _mat(self.T_target_source),
             "coarse": self.coarse, "keypoint_inliers": self.keypoint_inliers, "relative_fitness": num(self.relative_fitness),
+            "information": None if self.information is None else _mat(self.information),
         }
 
 
@@ -188,8 +192,7 @@ class ServerPipeline:
         self.out_dir = Path(out_dir)
         self.render_cfg = RasterSettings() if render_cfg is None else render_cfg
         self.progress = progress
-        g = params.pose_graph
-        self.graph = PoseGraph(g.robust_kernel, g.kernel_scale, g.odometry_sigma_rot, g.odometry_sigma_trans, g.max_iterations)
+        self.graph = PoseGraph(**asdict(params.pose_graph))  # the pose_graph.* keys are its arguments, by name
         self.submaps: dict[NodeId, SubmapMessage] = {}
         self.order: list[NodeId] = []  # arrival order
         self.descriptors: dict[NodeId, SubmapDescriptors] = {}
@@ -297,7 +300,8 @@ class ServerPipeline:
         seconds = time.perf_counter() - t0
         self.timing["registration"] += seconds
         rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds,
-                         res.color_agreement, res.T_target_source, res.coarse, res.keypoint_inliers, res.relative_fitness)
+                         res.color_agreement, res.T_target_source, res.coarse, res.keypoint_inliers, res.relative_fitness,
+                         res.information if res.accepted else None)
         if res.accepted:
             self.graph.add_loop(LoopEdge(source, target, res.T_target_source, res.information))
             self._dirty = True
@@ -373,7 +377,6 @@ class ServerPipeline:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             res = self.solve()
             msgs, p = [self.submaps[n] for n in sorted(self.submaps)], self.p
-
             merged = merge_submaps(msgs, res.poses, p.merge_min_opacity, progress=self.progress)
             self.timing["merge"] = merged.seconds
             g = merged.gaussians

@@ -71,12 +71,17 @@ class PoseGraphResult:
 
 class PoseGraph:
     def __init__(self, robust_kernel: str = "cauchy", kernel_scale: float = 1.0, odometry_sigma_rot: float = 0.01,
-                 odometry_sigma_trans: float = 0.02, max_iterations: int = 100) -> None:
+                 odometry_sigma_trans: float = 0.02, max_iterations: int = 100, loop_sigma_rot: float = 0.0,
+                 loop_sigma_trans: float = 0.0) -> None:
         if robust_kernel not in ("cauchy", "geman_mcclure", "huber", "none"):
             raise ValueError(f"unknown robust kernel {robust_kernel!r}")
+        if min(odometry_sigma_rot, odometry_sigma_trans) <= 0 or min(loop_sigma_rot, loop_sigma_trans) < 0:
+            raise ValueError(f"pose graph sigmas must be positive (odometry) and non-negative (loop floor), got odometry "
+                             f"{odometry_sigma_rot}/{odometry_sigma_trans}, loop {loop_sigma_rot}/{loop_sigma_trans}")
         self.robust_kernel = robust_kernel
         self.kernel_scale = kernel_scale
         self.odo_sigmas = np.array([odometry_sigma_rot] * 3 + [odometry_sigma_trans] * 3)
+        self.loop_floor = np.array([loop_sigma_rot] * 3 + [loop_sigma_trans] * 3)
         self.max_iterations = max_iterations
         self.anchors: dict[NodeId, np.ndarray] = {}  # each agent's own-frame anchor poses
         self.loops: list[LoopEdge] = []
@@ -86,6 +91,19 @@ class PoseGraph:
 
     def add_loop(self, edge: LoopEdge) -> None:
         self.loops.append(edge)
+
+    def loop_information(self, information: np.ndarray) -> np.ndarray:
+        """A loop's information for the factor: registration's, symmetrised, with the error floor added
+        to its covariance, inv(inv(info) + diag(floor^2)). Why a floor: registration's information is
+        ICP's on the two clouds, which are renders of fitted submaps, not the scene; the cloud's own
+        error (a few cm) is not in it, so alone it is overconfident (BENCHMARKS.md, "The pose graph's
+        noise model"). Where ICP is weak the floor changes little; where it is strong it bounds it."""
+        info = 0.5 * (information + information.T) + 1e-6 * np.eye(6)
+        if not self.loop_floor.any():
+            return info
+        cov = np.linalg.inv(info) + np.diag(self.loop_floor**2)
+        out = np.linalg.inv(cov)
+        return 0.5 * (out + out.T)
 
     def _odometry_edges(self) -> list[tuple[NodeId, NodeId, np.ndarray]]:
         by_agent = defaultdict(list)
@@ -153,7 +171,7 @@ class PoseGraph:
                 # Between(target, source) predicts inv(X_target) X_source = T_target_source: the
                 # measurement is the registration's transform itself and its right-perturbation
                 # information (LoopEdge.information) is in this factor's coordinates, no inversion.
-                info = 0.5 * (e.information + e.information.T) + 1e-6 * np.eye(6)
+                info = self.loop_information(e.information)
                 noise = self._robust(gtsam.noiseModel.Gaussian.Information(info))
                 graph.add(gtsam.BetweenFactorPose3(key[e.target], key[e.source], gtsam.Pose3(e.T_target_source), noise))
                 used.append(e)
@@ -166,7 +184,7 @@ class PoseGraph:
             pred = invert(poses[e.target]) @ poses[e.source]
             err = invert(e.T_target_source) @ pred
             xi = _log_se3_approx(err)
-            r = float(np.sqrt(xi @ e.information @ xi))
+            r = float(np.sqrt(xi @ self.loop_information(e.information) @ xi))
             weights[(e.source, e.target)] = _kernel_weight(self.robust_kernel, r, self.kernel_scale)
         return PoseGraphResult(poses, merged, unmerged, len(used), weights)
 
