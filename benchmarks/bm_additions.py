@@ -5,7 +5,8 @@ the renders of up to 8 of its keyframes (`registration.rd_views`; the paper: the
 registration is rejected when its matched points disagree in colour (`registration.color_check`;
 the paper has no such test), and the coarse pose comes from SIFT matches between the two submaps'
 rendered keyframes, FPFH + RANSAC only when those give too few inliers (`registration.keypoints`;
-the paper: FPFH). This replays one finished run's submaps through the server
+the paper: FPFH). An accepted pose is then polished at finer scales (`registration.polish_iterations`;
+off in the paper row only). This replays one finished run's submaps through the server
 (`benchmarks/bm_server.py`) with each combination and prints, per row: loops proposed and
 accepted, accepted loops that are wrong (more than 10 cm or 5 degrees from the true relative pose),
 each agent's relative pose error, and the PSNR of the merged map before refinement at the
@@ -36,8 +37,9 @@ ROWS = {  # key: (what the row is, config overrides)
              ["registration.keypoints=false", "registration.rd_views=8", "registration.color_check=true"]),
     "keypoints-nocolour": ("keypoints, up to 8 keyframe renders, no colour check",
                            ["registration.keypoints=true", "registration.rd_views=8", "registration.color_check=false"]),
-    "paper": ("the paper: FPFH, anchor view only, no colour check",
-              ["registration.keypoints=false", "registration.rd_views=1", "registration.color_check=false"]),
+    "paper": ("the paper: FPFH, anchor view only, no colour check, no polish",
+              ["registration.keypoints=false", "registration.rd_views=1", "registration.color_check=false",
+               "registration.polish_iterations=0"]),
     "anchor-colour": ("FPFH, anchor view only, colour check",
                       ["registration.keypoints=false", "registration.rd_views=1", "registration.color_check=true"]),
     "views-nocolour": ("FPFH, up to 8 keyframe renders, no colour check",

@@ -92,6 +92,37 @@ def test_icl_frames_register_without_initial_pose():
     assert np.linalg.norm(err[:3, 3]) < 0.03 and rotation_angle_deg(err[:3, :3]) < 2.0
 
 
+@pytest.mark.shared_data
+def test_polish_refines_a_pose_the_coarse_parameters_leave_off():
+    """Registration parameters 4x too coarse for the cloud (as the demo's x8 for clouds fitting ~x3.7):
+    the tuned stages stop ~1 cm off; the polish stages reach what parameters fitting the cloud give."""
+    root = SHARED / "icl_livingroom1_micro"
+    if not root.is_dir():
+        pytest.skip("../shared/data/icl_livingroom1_micro not found: real-data registration test skipped")
+    from dataclasses import replace
+
+    from cokoslam.datasets import load_dataset
+
+    seq = load_dataset("icl", root, resize=(320, 240)).agents[0]
+    K = seq.intrinsics
+    src = backproject(seq[20].depth, K.fx, K.fy, K.cx, K.cy)
+    tgt = backproject(seq[0].depth, K.fx, K.fy, K.cx, K.cy)
+    T_gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses[20]
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_euler("xyz", [1.5, -1, 1], degrees=True).as_matrix()
+    off[:3, 3] = [0.03, -0.02, 0.02]
+    coarse = RegistrationParams(icp_distance=0.02).scaled(4.0)
+    errors = {}
+    for iterations in (0, 30):
+        res = register_from_guess(src, tgt, T_gt @ off, replace(coarse, polish_iterations=iterations))
+        assert res.accepted, res.reason
+        err = np.linalg.inv(T_gt) @ res.T_target_source
+        errors[iterations] = np.linalg.norm(err[:3, 3])
+        assert np.all(np.linalg.eigvalsh(res.information) > 0)
+    # Measured: 0.97 cm without the polish, 0.46 cm with it (0.46 cm with parameters at scale 1).
+    assert errors[0] > 0.008 and errors[30] < 0.006, errors
+
+
 def test_colour_check_accepts_matching_and_rejects_mismatched_colours():
     rng = np.random.default_rng(2)
     target = room_cloud(rng)

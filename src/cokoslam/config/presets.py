@@ -23,6 +23,7 @@ PRESETS: dict[str, tuple[str, ...]] = {
         "server.loop_nearest_min_cos=0.825",
         "registration.method=icp_from_odometry",
         "registration.color_check=false",
+        "registration.polish_iterations=0",
         "pose_graph.robust_kernel=none",
     ),
 }

@@ -77,6 +77,7 @@ class RegistrationParams:
     edge_length_ratio: float
     icp_distance: float
     icp_iterations: int
+    polish_iterations: int
     min_fitness: float
     max_inlier_rmse_ratio: float  # fraction of icp_distance
     color_tolerance: float
@@ -240,6 +241,42 @@ def register_from_guess(source_points: np.ndarray, target_points: np.ndarray, T_
     return _refine_and_check(src, tgt, np.asarray(T_guess, dtype=np.float64), float("nan"), p, use_colors, t0, check_correction=False)
 
 
+def _information(src_fine, tgt_fine, T: np.ndarray, n_corr: int, p: RegistrationParams) -> np.ndarray:
+    """The pose's information matrix in the pose graph's coordinates (zero without correspondences)."""
+    import open3d as o3d
+
+    if n_corr == 0:
+        return np.zeros((6, 6))
+    raw = o3d.pipelines.registration.get_information_matrix_from_point_clouds(src_fine, tgt_fine, p.icp_distance, T)
+    # Open3D sums J^T J over correspondences with unit noise; rescale to `information_points`
+    # independent observations with noise sigma = icp_distance. Open3D's matrix is for a
+    # perturbation on the left of T (target frame); the pose graph's factor wants the right.
+    info = np.asarray(raw) * (min(n_corr, p.information_points) / n_corr) / (p.icp_distance**2)
+    return information_left_to_right(info, T)
+
+
+def _polish(src, tgt, T: np.ndarray, p: RegistrationParams) -> np.ndarray:
+    """An accepted pose refined at finer scales: point-to-plane ICP at 1/2 and 1/4 of icp_distance on
+    clouds at 1/8 and 1/16 of the coarse voxel. The tuned stage's distance is 4x the voxel its
+    clouds are thinned to; on the demo's rd loops its poses were 1.8 cm off (median), these stages
+    bring them to 1.1 cm (benchmarks/bm_loop_accuracy.py). A polish that moves the pose by more
+    than icp_distance or 2 degrees slid somewhere else: the accepted pose is kept."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T_polished = T.copy()
+    normals = o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius / 4, max_nn=30)
+    for distance, voxel in ((p.icp_distance / 2, p.voxel_size / 8), (p.icp_distance / 4, p.voxel_size / 16)):
+        s, t = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
+        t.estimate_normals(normals)
+        T_polished = np.asarray(reg.registration_icp(s, t, distance, T_polished, reg.TransformationEstimationPointToPlane(),
+                                                     reg.ICPConvergenceCriteria(1e-6, 1e-6, p.polish_iterations)).transformation).copy()
+    dT = np.linalg.inv(T) @ T_polished
+    if np.linalg.norm(dT[:3, 3]) > p.icp_distance or rotation_angle_deg(dT[:3, :3]) > 2.0:
+        return T
+    return T_polished
+
+
 def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: RegistrationParams, use_colors: bool, t0: float,
                       check_correction: bool, keypoint_inliers: int | None = None) -> RegistrationResult:
     """Coarse-to-fine point-to-plane ICP from T_coarse, then the acceptance tests.
@@ -269,14 +306,7 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
                                    reg.ICPConvergenceCriteria(1e-6, 1e-6, p.icp_iterations))
         T = np.asarray(icp.transformation).copy()
     n_corr = len(icp.correspondence_set)
-    info = np.zeros((6, 6))
-    if n_corr > 0:
-        raw = reg.get_information_matrix_from_point_clouds(src_fine, tgt_fine, p.icp_distance, T)
-        # Open3D sums J^T J over correspondences with unit noise; rescale to `information_points`
-        # independent observations with noise sigma = icp_distance. Open3D's matrix is for a
-        # perturbation on the left of T (target frame); the pose graph's factor wants the right.
-        info = np.asarray(raw) * (min(n_corr, p.information_points) / n_corr) / (p.icp_distance**2)
-        info = information_left_to_right(info, T)
+    info = _information(src_fine, tgt_fine, T, n_corr, p)
     color_agreement = None
     colored = 0
     if use_colors and n_corr > 0:
@@ -308,6 +338,9 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
         reasons.append(f"too few coloured correspondences ({colored} of {n_corr}) for the colour check")
     elif use_colors and color_agreement < p.min_color_agreement:
         reasons.append(f"colour agreement {color_agreement:.2f} < {p.min_color_agreement}")
+    if not reasons and p.polish_iterations > 0:
+        T = _polish(src, tgt, T, p)
+        info = _information(src_fine, tgt_fine, T, n_corr, p)
     return RegistrationResult(T, float(icp.fitness), float(icp.inlier_rmse), ransac_fitness, n_corr, info,
                               not reasons, "; ".join(reasons) or "ok", time.perf_counter() - t0, color_agreement,
                               "fpfh" if keypoint_inliers is None else "keypoints", keypoint_inliers, relative_fitness)
