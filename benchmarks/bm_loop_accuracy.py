@@ -5,7 +5,8 @@ fine stage (coarse-to-fine point-to-plane ICP, server/registration.py) on clouds
 ways, and each result is compared with the true relative anchor pose:
 
 - `as run`: the loop's recorded pose (what the pose graph got);
-- `refit`: the same clouds and ICP again (how much a re-run alone moves);
+- `refit`: the same clouds and today's registration from the recorded pose (with the polish,
+  registration.polish_iterations, unless the run's config turns it off); `nopolish`: without it;
 - `views=N`: rd clouds fused from N keyframe renders instead of the run's registration.rd_views;
 - `alpha=A`: rd clouds keep pixels with alpha >= A (the run's registration.rd_min_alpha otherwise);
 - `normalized`: rd clouds with the rendered depth divided by alpha;
@@ -40,7 +41,7 @@ from _machine import machine  # noqa: E402
 from bm_pose_graph import load_run, solve  # noqa: E402
 from bm_server import find_submaps, pose_error  # noqa: E402
 
-DEFAULT_VARIANTS = "as run,refit,views=1,views=16,alpha=0.99,normalized,scale=4,scale=2,colored"
+DEFAULT_VARIANTS = "as run,nopolish,refit,polish=0.02:0.02,views=16,alpha=0.99,scale=4"  # scale=2: ~50 s a loop
 
 
 def colored_refit(src_pts, tgt_pts, src_col, tgt_col, T0: np.ndarray, p) -> np.ndarray:
@@ -116,9 +117,11 @@ def main() -> int:
         for v in variants:
             t0 = time.perf_counter()
             pipe = base
-            if v.startswith(("views=", "alpha=", "normalized", "scale=")):
+            if v.startswith(("views=", "alpha=", "normalized", "scale=", "nopolish")):
                 key, _, val = v.partition("=")
-                if key == "views":
+                if key == "nopolish":
+                    change = {"registration": dataclasses.replace(base.p.registration, polish_iterations=0)}
+                elif key == "views":
                     change = {"rd_views": int(val)}
                 elif key == "alpha":
                     change = {"rd_min_alpha": float(val)}
