@@ -35,6 +35,12 @@ instead of the absolute min_fitness, with the same colour and inlier-RMSE tests.
 demo scene of seed 1 (BENCHMARKS.md): FPFH put all 12 inter-agent proposals 1.35-6.65 m off;
 with keypoints 6 of them end within 26 cm (benchmarks/bm_server.py's loop table), and the true pose's absolute fitness there is 0.18-0.29.
 
+Polish (our addition, `registration.polish_iterations`): an accepted pose is refined by two more
+point-to-plane ICP stages at half and a quarter of icp_distance, on clouds at 1/8 and 1/16 of the
+coarse voxel; the acceptance tests stay on the tuned stage, whose thresholds were set there. The
+demo's x8 scale fits its rd clouds' spacing at ~x3.7, so the tuned stage stops where its voxels
+do: 1.8 cm off on the demo's rd loops, 1.1 cm after the polish (benchmarks/bm_loop_accuracy.py).
+
 Metric parameters are the reference (Replica) values times `scene_scale`.
 """
 
