@@ -345,7 +345,13 @@ def run_ablation(cfg_source: str, overrides: list[str], out: Path, modes: tuple[
         records.append(cell_record(cell, metrics, None if magic_entry(metrics) else _cell_magic_bytes(out / cell.name)))
     write_atomic(out / "ablation.json", json.dumps(records, indent=1).encode())
     write_atomic(out / "ablation.md", format_ablation(records).encode())
+    if records:
+        from cokoslam.evaluation.ablation import magic_baseline_mb
+        from cokoslam.evaluation.plots import ablation_bytes_vs_psnr
+
+        ablation_bytes_vs_psnr(out / "ablation.png", records, magic_baseline_mb(records))
     print(format_ablation(records))
+    print(f"plot: {out / 'ablation.png'}")
     return records
 
 

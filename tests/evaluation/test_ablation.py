@@ -7,7 +7,7 @@ import pytest
 from cokoslam.config import load_config
 from cokoslam.config.presets import PRESETS, preset_overrides
 from cokoslam.errors import ConfigError
-from cokoslam.evaluation.ablation import Cell, format_ablation, grid
+from cokoslam.evaluation.ablation import Cell, format_ablation, grid, magic_baseline_mb
 from cokoslam.launch import run_ablation
 
 
@@ -66,6 +66,9 @@ def test_tables_are_remade_from_saved_cells_without_running(tmp_path):
     assert pcd["rpe_max"] == {"trans_cm": 1.25, "rot_deg": 0.5} and rd["rpe_max"] is None
     assert table.count("| yes (1.2 cm, 0.5°) |") == 1 and "| wrongly (610.0 cm, 179.0°) |" in table
     assert format_ablation([]).startswith("# Ablation")
+    assert magic_baseline_mb(records) == 50.0 and magic_baseline_mb([rd, cd]) is None
+    png = (tmp_path / "ablation.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
 
 def test_magic_preset_is_the_magic_slam_configuration():

@@ -219,7 +219,7 @@ def agent(
 @app.command()
 def ablation(
     config: Annotated[str, typer.Argument(help="Shipped config name (e.g. synthetic) or YAML path.")],
-    out: Annotated[Path, typer.Option(help="Folder for the cells' runs, ablation.json and ablation.md.")],
+    out: Annotated[Path, typer.Option(help="Folder for the cells' runs, ablation.json, ablation.md and ablation.png.")],
     dataset: Annotated[Optional[list[Path]], typer.Option(help="Dataset folder; repeat it for several scenes (mean and spread over them).")] = None,
     seeds: Annotated[Optional[str], typer.Option(help="Instead of --dataset: the demo's synthetic scene for each of these seeds, comma-separated (e.g. 0,1,2; made once and cached), each run with that config seed.")] = None,
     agents: Annotated[int, typer.Option(min=1, help="With --seeds: agents of each scene.")] = 2,

@@ -108,6 +108,12 @@ def _magic_mb(rec: dict | None) -> float | None:
     return None if magic is None else sum(magic.values()) / 1e6
 
 
+def magic_baseline_mb(records: list[dict]) -> float | None:
+    """MB of the pcd every-5th no-compaction cell counted as MAGiC-SLAM's code sends it (None without that cell)."""
+    base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
+    return _magic_mb(base)
+
+
 def format_ablation(records: list[dict]) -> str:
     """The paper's ablation table: MB per agent for every cell, plus keyframes, PSNR and whether it merged.
 

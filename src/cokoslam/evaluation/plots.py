@@ -255,3 +255,43 @@ def keyframe_timeline(
     fig.tight_layout()
     fig.savefig(out)
     return Path(out)
+
+
+_MODE_COLOURS = {"pcd": "tab:blue", "rd": "tab:orange", "cd": "tab:green"}
+
+
+def ablation_bytes_vs_psnr(out: Path, records: Sequence[Mapping], magic_mb: float | None = None) -> Path:
+    """The ablation grid as one picture: MB sent by each cell (log x) against its merged map's PSNR,
+    at the held-out views (filled markers) and at its keyframes (open), one colour per mode, the
+    marker's shape for keyframing x compaction, each labelled; a vertical line at the MAGiC-like
+    cell's content counted as MAGiC-SLAM's code sends it (`magic_mb`), where given."""
+    from matplotlib.figure import Figure
+
+    shapes = {(True, True): "o", (True, False): "s", (False, True): "^", (False, False): "D"}
+    fig = Figure(figsize=(7.2, 4.4), dpi=_DPI)
+    ax = fig.subplots()
+    for r in records:
+        mb = sum(r["bytes_per_agent"].values()) / 1e6
+        colour, shape = _MODE_COLOURS.get(r["mode"], "tab:gray"), shapes[(bool(r["keyframing"]), bool(r["compaction"]))]
+        name = f"{r['mode']} {'+K' if r['keyframing'] else '-K'} {'+C' if r['compaction'] else '-C'}"
+        if r.get("psnr_held_out") is not None:
+            ax.scatter([mb], [r["psnr_held_out"]], color=colour, marker=shape, s=42, zorder=3)
+            ax.annotate(name, (mb, r["psnr_held_out"]), textcoords="offset points", xytext=(5, -3), fontsize=7)
+        if r.get("psnr") is not None:
+            ax.scatter([mb], [r["psnr"]], facecolors="none", edgecolors=colour, marker=shape, s=42, zorder=3)
+            ax.plot([mb, mb], [r["psnr"], r.get("psnr_held_out") or r["psnr"]], color=colour, lw=0.5, alpha=0.5)
+    if magic_mb:
+        ax.axvline(magic_mb, color="k", lw=0.8, ls="--")
+        ax.annotate(f"MAGiC-SLAM's code, pcd -K -C\n({magic_mb:.1f} MB)", (magic_mb, 0.02), xycoords=("data", "axes fraction"),
+                    xytext=(-4, 0), textcoords="offset points", ha="right", fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("MB sent (both agents, all messages)")
+    ax.set_ylabel("merged map PSNR [dB]")
+    ax.set_title("ablation: filled = held-out views (ground-truth poses), open = keyframes", fontsize=9)
+    handles = [ax.scatter([], [], color=c, marker="o", label=m) for m, c in _MODE_COLOURS.items()]
+    handles += [ax.scatter([], [], color="gray", marker=s, label=f"{'+K' if k else '-K'} {'+C' if c else '-C'}") for (k, c), s in shapes.items()]
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    ax.grid(True, which="both", lw=0.3, alpha=0.5)
+    fig.tight_layout()
+    fig.savefig(out)
+    return Path(out)
