@@ -200,7 +200,7 @@ class RegistrationConfig(Section):
     polish_iterations: int = Field(
         30, ge=0, description="an accepted pose is polished by two more point-to-plane ICP stages at 1/2 and 1/4 of icp_distance "
         "(voxels 1/8 and 1/16 of voxel_size), at most this many iterations each; 0: off. The acceptance tests stay on the tuned stage. "
-        "Measured (benchmarks/bm_loop_accuracy.py, 12 rd loops of the demo scene): loop error median 1.82 -> 1.14 cm, ~2 s a loop")
+        "Measured (benchmarks/bm_loop_accuracy.py, 12 rd loops of the demo scene): loop error median 1.82 -> 1.14 cm, ~3 s a loop")
     min_fitness: float = Field(0.35, ge=0, le=1)
     max_inlier_rmse_ratio: float = Field(
         0.65, gt=0, le=1, description="reject when ICP's inlier RMSE exceeds this fraction of icp_distance (scene-free). Inliers scattered "
