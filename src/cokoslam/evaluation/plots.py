@@ -282,8 +282,8 @@ def ablation_bytes_vs_psnr(out: Path, records: Sequence[Mapping], magic_mb: floa
             ax.plot([mb, mb], [r["psnr"], r.get("psnr_held_out") or r["psnr"]], color=colour, lw=0.5, alpha=0.5)
     if magic_mb:
         ax.axvline(magic_mb, color="k", lw=0.8, ls="--")
-        ax.annotate(f"MAGiC-SLAM's code, pcd -K -C\n({magic_mb:.1f} MB)", (magic_mb, 0.02), xycoords=("data", "axes fraction"),
-                    xytext=(-4, 0), textcoords="offset points", ha="right", fontsize=7)
+        ax.annotate(f"MAGiC-SLAM's code,\npcd -K -C\n({magic_mb:.1f} MB)", (magic_mb, 0.98), xycoords=("data", "axes fraction"),
+                    xytext=(-4, 0), textcoords="offset points", ha="right", va="top", fontsize=7)
     ax.set_xscale("log")
     ax.set_xlabel("MB sent (both agents, all messages)")
     ax.set_ylabel("merged map PSNR [dB]")
