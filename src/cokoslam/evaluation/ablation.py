@@ -108,10 +108,14 @@ def _magic_mb(rec: dict | None) -> float | None:
     return None if magic is None else sum(magic.values()) / 1e6
 
 
+def _baseline(records: list[dict]) -> dict | None:
+    """The pcd every-5th no-compaction cell (the MAGiC-SLAM-like one), None when not run."""
+    return next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
+
+
 def magic_baseline_mb(records: list[dict]) -> float | None:
-    """MB of the pcd every-5th no-compaction cell counted as MAGiC-SLAM's code sends it (None without that cell)."""
-    base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
-    return _magic_mb(base)
+    """MB of the MAGiC-like cell counted as MAGiC-SLAM's code sends it (None without that cell)."""
+    return _magic_mb(_baseline(records))
 
 
 def format_ablation(records: list[dict]) -> str:
@@ -123,7 +127,7 @@ def format_ablation(records: list[dict]) -> str:
     if not records:
         return "# Ablation\n\n(no cells have results yet)\n"
     agents = sorted({a for r in records for a in r["bytes_per_agent"]}, key=int)
-    base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
+    base = _baseline(records)
     head = ["mode", "keyframing", "compaction", *[f"MB agent {a}" for a in agents], "MB total", "vs pcd -K -C",
             "MB submaps", "submaps vs pcd -K -C", "MB as MAGiC's code", "vs MAGiC's code -K -C",
             *[f"KF agent {a}" for a in agents], "PSNR [dB]", "PSNR held out [dB]", "merged"]
@@ -170,7 +174,7 @@ def seed_summary(records_by_scene: dict[str, list[dict]]) -> list[dict]:
     is left out of that scene's figures (`scenes` says which ones it has)."""
     by_cell: dict[str, list[tuple[str, dict, dict | None]]] = {}
     for scene, records in records_by_scene.items():
-        base = next((r for r in records if r["mode"] == "pcd" and not r["keyframing"] and not r["compaction"]), None)
+        base = _baseline(records)
         for r in records:
             by_cell.setdefault(r["run"], []).append((scene, r, base))
     order = [c.name for c in grid()]

@@ -299,18 +299,17 @@ class ServerPipeline:
             res = register(cs, ct, self.p.registration, col_s, col_t, matches)
         seconds = time.perf_counter() - t0
         self.timing["registration"] += seconds
-        rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds,
-                         res.color_agreement, res.T_target_source, res.coarse, res.keypoint_inliers, res.relative_fitness,
-                         res.information if res.accepted else None)
+        rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds, res.color_agreement,
+                         res.T_target_source, res.coarse, res.keypoint_inliers, res.relative_fitness, res.information if res.accepted else None)
+        colour = "n/a" if res.color_agreement is None else f"{res.color_agreement:.2f}"
         if res.accepted:
             self.graph.add_loop(LoopEdge(source, target, res.T_target_source, res.information))
             self._dirty = True
             log.info("loop %s -> %s accepted: fitness %.3f, RMSE %.4f, %d correspondences, colour agreement %s, %.1f s", source, target,
-                     res.fitness, res.inlier_rmse, res.n_correspondences, "n/a" if res.color_agreement is None else f"{res.color_agreement:.2f}",
-                     seconds)
+                     res.fitness, res.inlier_rmse, res.n_correspondences, colour, seconds)
         else:
             log.info("loop %s -> %s rejected: %s (fitness %.3f, RANSAC fitness %.3f, colour agreement %s, %.1f s)", source, target,
-                     res.reason, res.fitness, res.ransac_fitness, "n/a" if res.color_agreement is None else f"{res.color_agreement:.2f}", seconds)
+                     res.reason, res.fitness, res.ransac_fitness, colour, seconds)
         return rec
 
     def solve(self) -> PoseGraphResult:
@@ -361,14 +360,10 @@ class ServerPipeline:
         """Corrected anchor poses of `agent_id`'s submaps in the merged frame (none when unmerged)."""
         with self._lock:
             res = self.solve()
-            subs = sorted(s for a, s in self.submaps if a == agent_id)
             merged = agent_id in res.merged_agents
-            if merged:
-                ids = np.array(subs, dtype=np.int64)
-                poses = np.stack([res.poses[(agent_id, s)] for s in subs]).astype(np.float64)
-            else:
-                ids, poses = np.zeros(0, np.int64), np.zeros((0, 4, 4), np.float64)
-            return PoseCorrectionMessage(self.run_id or "", agent_id, ids, poses, merged)
+            subs = sorted(s for a, s in self.submaps if a == agent_id) if merged else []  # unmerged: no poses
+            poses = np.stack([res.poses[(agent_id, s)] for s in subs]).astype(np.float64) if subs else np.zeros((0, 4, 4), np.float64)
+            return PoseCorrectionMessage(self.run_id or "", agent_id, np.array(subs, dtype=np.int64), poses, merged)
 
     # ----- final part ---------------------------------------------------------------------------
     def finish(self) -> dict:
