@@ -2,7 +2,10 @@
 
 Runs agent 0 of the demo scene (made with `coko synth` into a cache folder if missing), every frame,
 with the CPU default config (`synthetic`) and, in the same run, the previous CPU default (every
-frame mapped at 160x120, 30 Adam tracking steps from Open3D odometry) for a ratio. Torch and OpenMP
+frame mapped at 160x120, 30 Adam tracking steps from Open3D odometry) for a ratio. Quality: ATE,
+the submaps at their keyframes, and the union of the agent's submaps at its held-out test views
+(frames it never saw): PSNR over whole images, over the pixels the map covers (alpha >= 0.95), and
+the covered fraction, which tell holes from fit. Torch and OpenMP
 are limited to one thread (`--threads` to change). Prints a table and the machine.
 
 Usage:
@@ -10,6 +13,7 @@ Usage:
     .venv/bin/python benchmarks/bm_agent.py --frames 300 --json
     .venv/bin/python benchmarks/bm_agent.py --variants new  # only the current default
     .venv/bin/python benchmarks/bm_agent.py --variants overlap,new  # mapping thread vs sequential
+    .venv/bin/python benchmarks/bm_agent.py --variants new --variant "75 steps:compaction.finalize_iterations=75"
 
 With `overlap` the agent maps on a second thread (agent.overlap_mapping), so with `--threads 1`
 it uses two cores; its stage seconds overlap in time, and `waiting_for_mapping` is the time
@@ -44,6 +48,9 @@ VARIANTS = {
     # Mapping on a thread beside tracking: a second core when --threads 1 (one per thread).
     "overlap": ("CPU default, mapping thread beside tracking", ["agent.overlap_mapping=true"]),
     "previous": ("previous CPU default (160x120, Adam tracking)", PREVIOUS_DEFAULT),
+    # The descriptor's matrix products in float32 and in bfloat16 (keyframing.descriptor_precision).
+    "fp32": ("CPU default, float32 descriptor", ["keyframing.descriptor_precision=float32"]),
+    "bf16": ("CPU default, bfloat16 descriptor", ["keyframing.descriptor_precision=bfloat16"]),
 }
 
 
@@ -55,6 +62,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--variants", default="new,previous", help="comma-separated: " + ", ".join(VARIANTS))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override for every variant")
+    ap.add_argument("--variant", action="append", default=[], metavar="LABEL:KEY=VALUE[;KEY=VALUE]",
+                    help="an extra variant after --variants (e.g. a point of a budget curve)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
@@ -65,39 +74,48 @@ def main() -> int:
     from cokoslam.agent.run import run_agent
     from cokoslam.config import load_config
     from cokoslam.datasets import load_dataset
-    from cokoslam.evaluation.agent_eval import submap_render_metrics, trajectory_ate_cm
+    from cokoslam.evaluation.agent_eval import submap_held_out_metrics, submap_render_metrics, trajectory_ate_cm
     from cokoslam.synth import generate_dataset, matches_manifest
 
     if not matches_manifest(args.scene, agents=2, frames=300, width=320, height=240, seed=0, depth_noise=False):
         generate_dataset(args.scene, agents=2, frames=300, width=320, height=240, seed=0, progress=False)
+    variants = [VARIANTS[key.strip()] for key in args.variants.split(",") if key.strip()]
+    for spec in args.variant:
+        label, _, sets = spec.partition(":")
+        variants.append((label, [x for x in sets.split(";") if x]))
     rows = []
-    for key in args.variants.split(","):
-        name, overrides = VARIANTS[key.strip()]
+    for name, overrides in variants:
         cfg = load_config("synthetic", [f"dataset.path={args.scene}", f"dataset.frame_limit={args.frames}", f"raster.num_threads={args.threads}",
                                         *overrides, *args.set])
-        seq = load_dataset(cfg.dataset.kind, args.scene, resize=cfg.dataset.resize, stride=cfg.dataset.stride,
-                           frame_limit=args.frames).agents[args.agent]
+        ds = load_dataset(cfg.dataset.kind, args.scene, resize=cfg.dataset.resize, stride=cfg.dataset.stride, frame_limit=args.frames)
+        seq = ds.agents[args.agent]
         with tempfile.TemporaryDirectory() as tmp:
             result, agent, writer = run_agent(cfg, seq, args.agent, Path(tmp), "bench", progress=False)
             render = submap_render_metrics(writer.messages, seq, render_config(cfg)).to_dict()
+            held_out = submap_held_out_metrics(writer.messages, agent.poses, seq, ds.test_views[args.agent],
+                                               ds.gt_world_from_agent[args.agent], render_config(cfg)).to_dict()
         stages = {k: v["seconds"] / result.frames for k, v in agent.timer.as_dict().items()}
         w, h = seq.intrinsics.width, seq.intrinsics.height
         rows.append({"variant": name, "mapping_size": f"{w}x{h}", "stride": cfg.dataset.stride, "frames": result.frames,
                      "keyframes": result.keyframes, "submaps": result.submaps, "gaussians_sent": result.gaussians_sent,
                      "seconds": round(result.seconds, 2), "fps": round(result.frames / result.seconds, 3),
-                     "ate_cm": trajectory_ate_cm(agent.poses, seq), "keyframe_psnr": render.get("psnr"), "s_per_frame": stages})
+                     "ate_cm": trajectory_ate_cm(agent.poses, seq), "keyframe_psnr": render.get("psnr"),
+                     "held_out_psnr": held_out.get("psnr"), "held_out_views": held_out["views"],
+                     "held_out_covered_psnr": held_out.get("covered_psnr"), "held_out_coverage": held_out.get("coverage"), "s_per_frame": stages})
     if args.json:
         print(json.dumps({"machine": machine(args.threads), "rows": rows}, indent=2))
         return 0
     print(f"machine: {machine(args.threads)}")
     print(f"agent {args.agent} of {args.scene}, {args.frames} frames\n")
     stages = sorted({s for r in rows for s in r["s_per_frame"]})
-    print("| variant | mapped at | frames | keyframes | Gaussians sent | frames/s | ATE [cm] | keyframe PSNR [dB] | "
+    print("| variant | mapped at | frames | keyframes | Gaussians sent | frames/s | ATE [cm] | keyframe PSNR [dB] | held-out PSNR [dB] (views) | held-out, covered pixels [dB] | covered | "
           + " | ".join(f"{s} [s/frame]" for s in stages) + " |")
-    print("|---|---|---|---|---|---|---|---|" + "---|" * len(stages))
+    print("|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(stages))
     for r in rows:
+        held = "- | - | -" if r["held_out_psnr"] is None else (
+            f"{r['held_out_psnr']:.2f} ({r['held_out_views']}) | {r['held_out_covered_psnr']:.2f} | {100 * r['held_out_coverage']:.1f} %")
         print(f"| {r['variant']} | {r['mapping_size']} | {r['frames']} | {r['keyframes']} | {r['gaussians_sent']:,} | {r['fps']:.2f} | "
-              f"{r['ate_cm']:.2f} | {r['keyframe_psnr']:.2f} | " + " | ".join(f"{r['s_per_frame'].get(s, 0):.3f}" for s in stages) + " |")
+              f"{r['ate_cm']:.2f} | {r['keyframe_psnr']:.2f} | {held} | " + " | ".join(f"{r['s_per_frame'].get(s, 0):.3f}" for s in stages) + " |")
     if len(rows) > 1:
         base = rows[-1]
         for r in rows[:-1]:

@@ -1,9 +1,10 @@
-"""Is the DINOv2 descriptor cheaper in int8? Speed against what the keyframe rule would decide.
+"""Is the DINOv2 descriptor cheaper in bf16 or int8? Speed against what the keyframe rule would decide.
 
 The agent computes a DINOv2 descriptor of every frame (about 0.12 s a frame on one core, the
-largest stage after mapping and tracking; BENCHMARKS.md "Agent throughput"). Dynamic int8
-quantisation of the ViT's linear layers (torch.ao, per-tensor or per-channel weights) is the usual
-CPU speed-up. DINOv2's similarities are compressed (consecutive frames 0.005 apart in cosine
+largest stage after mapping and tracking; BENCHMARKS.md "Agent throughput"). Two CPU speed-ups:
+bf16 matrix products under autocast (`keyframing.descriptor_precision: bfloat16`; fast where the
+CPU has bf16 instructions, AVX512-BF16 or AMX) and dynamic int8 quantisation of the ViT's linear
+layers (torch.ao, per-tensor or per-channel weights). DINOv2's similarities are compressed (consecutive frames 0.005 apart in cosine
 distance, the keyframe threshold 0.02; docs/descriptors.md), so what matters is not the
 descriptor's error alone but whether the keyframe rule still picks the same frames. For the
 first FRAMES frames of agent 0 of the demo scene, each variant reports: ms a frame (one thread, the
@@ -55,7 +56,7 @@ def main() -> int:
     import cv2
     import torch
 
-    from cokoslam.features.descriptors import CALIBRATED_THRESHOLDS, build_descriptor
+    from cokoslam.features.descriptors import CALIBRATED_THRESHOLDS, build_descriptor, cpu_multiplies_bf16
 
     torch.set_num_threads(1)
     paths = sorted((args.scene / "agent_0" / "results").glob("frame*.jpg"))[: args.frames]
@@ -67,8 +68,8 @@ def main() -> int:
     print(f"{len(images)} frames of {args.scene.name} agent 0; keyframe rule alpha {alpha}, beta {beta}\n")
 
     def variant(name: str):
-        extractor = build_descriptor("dinov2", num_threads=1, cache=False)
-        if name != "fp32":
+        extractor = build_descriptor("dinov2", num_threads=1, cache=False, precision="bfloat16" if name == "bf16" else "float32")
+        if name.startswith("int8"):
             from torch.ao.quantization import per_channel_dynamic_qconfig, quantize_dynamic
 
             spec = {torch.nn.Linear} if name == "int8 per-tensor" else {torch.nn.Linear: per_channel_dynamic_qconfig}
@@ -78,7 +79,8 @@ def main() -> int:
         return extractor
 
     results = {}
-    for name in ("fp32", "int8 per-tensor", "int8 per-channel"):
+    print(f"bf16 instructions on this CPU: {cpu_multiplies_bf16()}")
+    for name in ("fp32", "bf16", "int8 per-tensor", "int8 per-channel"):
         extractor = variant(name)
         best = float("inf")
         for _ in range(2):
@@ -88,14 +90,17 @@ def main() -> int:
         results[name] = (best, feats)
     ref = results["fp32"][1]
     ref_kf, _ = keyframes(ref, alpha, beta)
-    print("| descriptor | ms / frame | speed-up | min cos to fp32 | max pairwise similarity change | median consecutive distance | keyframes | submaps | keyframes as fp32's |")
+    print("| descriptor | ms / frame | speed-up | max distance to fp32 | pairwise similarity change: median / max | median consecutive distance | "
+          "keyframes | submaps | keyframes as fp32's (within one frame) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, (sec, feats) in results.items():
         picked, submaps = keyframes(feats, alpha, beta)
         consecutive = 1.0 - (feats[:-1] * feats[1:]).sum(1)
-        print(f"| {name} | {1000 * sec:.1f} | {results['fp32'][0] / sec:.2f}x | {float((feats * ref).sum(1).min()):.4f} | "
-              f"{float(np.abs(ref @ ref.T - feats @ feats.T).max()):.4f} | {float(np.median(consecutive)):.4f} | {len(picked)} | {submaps} | "
-              f"{len(set(picked) & set(ref_kf))} of {len(ref_kf)} |")
+        change = np.abs(ref @ ref.T - feats @ feats.T)
+        near = sum(1 for k in ref_kf if any(abs(k - p) <= 1 for p in picked))
+        print(f"| {name} | {1000 * sec:.1f} | {results['fp32'][0] / sec:.2f}x | {float(1.0 - (feats * ref).sum(1).min()):.1e} | "
+              f"{float(np.median(change)):.4f} / {float(change.max()):.4f} | {float(np.median(consecutive)):.4f} | {len(picked)} | {submaps} | "
+              f"{len(set(picked) & set(ref_kf))} ({near}) of {len(ref_kf)} |")
     return 0
 
 

@@ -12,7 +12,9 @@ from cokoslam.features.descriptors import (
     DescriptorExtractor,
     build_descriptor,
     content_key,
+    cpu_multiplies_bf16,
     resized_shape,
+    resolve_precision,
 )
 
 
@@ -151,6 +153,15 @@ def test_batch_groups_different_sizes():
     np.testing.assert_allclose(np.linalg.norm(batch, axis=1), 1.0, atol=1e-6)
 
 
+def test_precision_auto_follows_the_cpu_and_bad_values_are_rejected():
+    assert resolve_precision("auto") == ("bfloat16" if cpu_multiplies_bf16() else "float32")
+    assert resolve_precision("float32") == "float32" and resolve_precision("bfloat16") == "bfloat16"
+    with pytest.raises(ValueError, match="descriptor precision must be"):
+        resolve_precision("int8")
+    extractor, _ = fake_extractor()
+    assert extractor.precision == "float32"
+
+
 def test_build_descriptor_rejects_bad_options():
     with pytest.raises(ValueError, match="unknown descriptor kind"):
         build_descriptor("netvlad")
@@ -198,6 +209,23 @@ def test_real_batch_matches_single_frames(dinov2_descriptors, photos):
     extractor = dinov2_descriptors[DEFAULT_POOLING]
     frames = [photos["icl_0"], photos["icl_120"], photos["tum"]]  # all 640x480: one batch
     np.testing.assert_allclose(extractor.batch(frames), np.stack([extractor(f) for f in frames]), atol=1e-5)
+
+
+@pytest.mark.shared_data
+def test_dinov2_in_bfloat16_stays_close_to_float32(dinov2_descriptors, photos):
+    """The bf16 backbone (autocast matrix products) against fp32 on five real frames: each
+    descriptor within cosine distance 4e-5 of its fp32 value and every pairwise similarity (the
+    keyframe rule thresholds distances at 0.02) within 4e-3; measured 1.9e-5 and 1.9e-3."""
+    fp32 = dinov2_descriptors[DEFAULT_POOLING]
+    bf16 = DescriptorExtractor(fp32.name, fp32.dim, fp32._backbone, input_size=fp32.input_size, multiple=fp32.multiple,
+                               num_threads=1, precision="bfloat16")
+    assert bf16.precision == "bfloat16"
+    frames = [photos[n] for n in ("icl_0", "icl_120", "tum", "nyu", "sun")]
+    a, b = np.stack([fp32(f) for f in frames]), np.stack([bf16(f) for f in frames])
+    assert b.dtype == np.float32 and np.allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-5)
+    assert float(1.0 - (a * b).sum(1).min()) < 4e-5
+    assert float(np.abs(a @ a.T - b @ b.T).max()) < 4e-3
+    assert not np.array_equal(a, b)  # bf16 really ran
 
 
 def test_default_dinov2_extractor_caches(dinov2_descriptors, weights_cache):

@@ -296,6 +296,6 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     beta = beta if k.new_submap_threshold is None else k.new_submap_threshold
     keyframer = Keyframer(k.mode, alpha, beta, k.min_keyframes_per_submap, k.max_keyframes_per_submap, k.every_n, k.new_submap_every)
     if descriptor is None:
-        descriptor = build_descriptor(k.descriptor)
+        descriptor = build_descriptor(k.descriptor, precision=k.descriptor_precision)
     return Agent(agent_id, run_id, intrinsics, tracker, mapper, keyframer, descriptor, cfg.agent.transmission, rcfg, emit,
                  needs_every_descriptor=(k.mode == "feature"), device=device, overlap_mapping=cfg.agent.overlap_mapping)
