@@ -138,7 +138,7 @@ class KeyframingConfig(Section):
     mode: Literal["feature", "every_n"] = Field("feature", description="feature distance (the paper) or every n-th frame (MAGiC-SLAM baseline)")
     descriptor: Literal["dinov2", "efficientnet"] = "dinov2"
     descriptor_precision: Literal["auto", "float32", "bfloat16"] = Field(
-        "float32", description="the descriptor network's matrix products: auto = bfloat16 where the CPU has bf16 instructions (AVX512-BF16, AMX), else float32")
+        "auto", description="the descriptor network's matrix products: auto = bfloat16 where the CPU has bf16 instructions (AVX512-BF16, AMX), else float32 (benchmarks/bm_descriptor_precision.py)")
     threshold: float | None = Field(None, gt=0, description="alpha: a frame is a keyframe when its cosine distance to every keyframe of the submap is >= this (null: the descriptor's calibrated value, docs/descriptors.md)")
     new_submap_threshold: float | None = Field(None, gt=0, description="new submap when the cosine distance to the submap's first frame exceeds this ... (null: calibrated)")
     min_keyframes_per_submap: int = Field(10, ge=1, description="... and the submap holds at least this many keyframes")
