@@ -13,7 +13,7 @@ Usage:
     .venv/bin/python benchmarks/bm_agent.py --frames 300 --json
     .venv/bin/python benchmarks/bm_agent.py --variants new  # only the current default
     .venv/bin/python benchmarks/bm_agent.py --variants overlap,new  # mapping thread vs sequential
-    .venv/bin/python benchmarks/bm_agent.py --variants new --variant "75 steps:compaction.finalize_iterations=75"
+    .venv/bin/python benchmarks/bm_agent.py --variants new --variant "finalize 200:compaction.finalize_iterations=200"
 
 With `overlap` the agent maps on a second thread (agent.overlap_mapping), so with `--threads 1`
 it uses two cores; its stage seconds overlap in time, and `waiting_for_mapping` is the time
@@ -40,7 +40,7 @@ PREVIOUS_DEFAULT = [
     "tracking.gn_iterations=0", "tracking.odometry=open3d", "tracking.select_init=true",
     "mapping.iterations=30", "mapping.new_submap_iterations=300", "mapping.new_submap_points=4000",
     "mapping.new_submap_gradient_points=400", "mapping.keyframes_per_iteration=3",
-    "compaction.finalize_iterations=300",
+    "compaction.finalize_iterations=300", "compaction.finalize_keyframes_per_iteration=null",
 ]
 
 VARIANTS = {

@@ -112,32 +112,16 @@ def install_admm_recorder(record: AdmmRecord) -> None:
     mapper_module.GaussianSPA = RecordingSPA
 
 
-def stacked_gaussians(messages: list[SubmapMessage]) -> dict:
-    """Agent 0's sent submaps as one set of Gaussians in agent 0's frame (its submaps share it)."""
-    import numpy as np
-
-    keys = messages[0].gaussians.keys()
-    return {k: np.concatenate([m.gaussians[k] for m in messages], 0) for k in keys}
-
-
 def held_out_psnr(messages: list[SubmapMessage], agent: Agent, ds: MultiAgentDataset, agent_id: int,
                   render_cfg: RasterSettings) -> tuple[dict, list[str]]:
-    """The evaluation's render.held_out, with agent 0 as the reference and its own frame as the map's:
-    the test views' GT poses carried into agent 0's frame through the rigid alignment of its keyframe
-    poses onto ground truth (render_eval.held_out_views), rendered on the stacked sent submaps."""
-    import numpy as np
+    """Agent 0's sent submaps stacked in its own frame, at its held-out test views
+    (evaluation.agent_eval.submap_held_out_metrics: the views' GT poses carried into the agent's
+    frame through the rigid alignment of its trajectory onto ground truth)."""
+    from cokoslam.evaluation.agent_eval import submap_held_out_metrics
 
-    from cokoslam.evaluation.render_eval import held_out_views, render_merged_map
-
-    frames = np.array([r.frame_index for r in agent.records if r.decision != "skip"], dtype=int)
-    poses = np.stack([agent.poses[i] for i in frames])
-    notes: list[str] = []
-    views = held_out_views({agent_id: (frames, poses)}, ds, agent_id, notes)
-    if not views:
-        return {}, notes
-    result, _ = render_merged_map(stacked_gaussians(messages), views, ds, render_cfg, progress=False,
-                                  sequences={a: tv.frames for a, tv in ds.test_views.items()})
-    return result, notes
+    m = submap_held_out_metrics(messages, agent.poses, ds.agents[agent_id], ds.test_views[agent_id],
+                                ds.gt_world_from_agent[agent_id], render_cfg)
+    return ({"psnr": m.psnr, "views": m.views} if m.views else {}), []
 
 
 def run_variant(variant: Variant, scene: Path, frames: int, agent_id: int, threads: int, extra: list[str]) -> dict:

@@ -91,3 +91,23 @@ def test_initial_pose_selection_prefers_the_candidate_the_map_explains(tiny_seq)
     # The residual itself: the true pose explains the frame better than the slid one.
     (r_gt, cover_gt), (r_slid, _) = tracker.score_pose(model, gt, frame.rgb, frame.depth), tracker.score_pose(model, slid, frame.rgb, frame.depth)
     assert r_gt < r_slid and cover_gt > 0.5
+
+
+def test_finalize_renders_the_configured_views_per_step(tiny_seq):
+    """compaction.finalize_keyframes_per_iteration: 1 view a step over the submap's keyframes, all
+    sampled alike; null: mapping.keyframes_per_iteration (2 in the synthetic config)."""
+    from cokoslam.agent.agent import compaction_params
+
+    cfg, mapper, model, kf0, _ = mapped_first_frame(tiny_seq, iterations=20)
+    keyframes = [kf0, keyframe(tiny_seq[2], tiny_seq.gt_poses[2]), keyframe(tiny_seq[4], tiny_seq.gt_poses[4])]
+    for per_step, expected in (("1", 1), ("null", 2)):
+        c = load_config("synthetic", ["dataset.resize=null", "compaction.finalize_iterations=6",
+                                      f"compaction.finalize_keyframes_per_iteration={per_step}"])
+        mapper.compaction = compaction_params(c)
+        seen: list[int] = []
+        render = mapper._render
+        mapper._render = lambda m, k: (seen.append(k.frame_index), render(m, k))[1]
+        stats = mapper.compact_submap(GaussianModel.from_raw(model.params), keyframes)
+        mapper._render = render
+        assert stats.iterations == 6 and len(seen) == 6 * expected
+        assert all(len(set(seen[i:i + expected])) == expected for i in range(0, len(seen), expected))  # distinct views in a step

@@ -75,6 +75,7 @@ class CompactionParams:
     finalize_kappa: float
     finalize_start: float
     finalize_end: float
+    finalize_keyframes_per_iteration: int | None
 
 
 @dataclass
@@ -189,16 +190,18 @@ class Mapper:
         return (s - s.mean(dim=1, keepdim=True)).abs().mean()
 
     def optimise(self, model: GaussianModel, keyframes: list[Keyframe], iterations: int, compaction: CompactionParams | None = None,
-                 current_in_every_step: bool = True, lr: LearningRates | None = None) -> MappingStats:
+                 current_in_every_step: bool = True, lr: LearningRates | None = None, views_per_step: int | None = None) -> MappingStats:
         """Optimise over `keyframes`; with `current_in_every_step`, `keyframes[-1]` (the current
         keyframe) is in every step and the others are sampled, else all are sampled alike.
-        `compaction` runs GaussianSPA inside this call's window."""
+        `views_per_step` (default mapping.keyframes_per_iteration; 0 = all) keyframes are rendered
+        per step. `compaction` runs GaussianSPA inside this call's window."""
+        per_step = self.p.keyframes_per_iteration if views_per_step is None else views_per_step
         if current_in_every_step:
             current, others = [keyframes[-1]], keyframes[:-1]
-            n_other = len(others) if self.p.keyframes_per_iteration <= 0 else min(len(others), self.p.keyframes_per_iteration - 1)
+            n_other = len(others) if per_step <= 0 else min(len(others), per_step - 1)
         else:
             current, others = [], keyframes
-            n_other = len(others) if self.p.keyframes_per_iteration <= 0 else min(len(others), self.p.keyframes_per_iteration)
+            n_other = len(others) if per_step <= 0 else min(len(others), per_step)
         model.set_requires_grad(True)
         opt = model.make_optimizer(self.p.lr if lr is None else lr)
         spa, sched = None, None
@@ -250,7 +253,8 @@ class Mapper:
         if c is None or c.phase not in ("finalize", "both") or c.finalize_iterations <= 0 or len(model) == 0:
             return MappingStats(0, 0, 0, len(model), float("nan"), 0)
         phase = dataclasses.replace(c, kappa=c.finalize_kappa, start=c.finalize_start, end=c.finalize_end)
-        return self.optimise(model, keyframes, c.finalize_iterations, phase, current_in_every_step=False)
+        return self.optimise(model, keyframes, c.finalize_iterations, phase, current_in_every_step=False,
+                             views_per_step=c.finalize_keyframes_per_iteration)
 
     def map(self, model: GaussianModel, keyframes: list[Keyframe], new_submap: bool) -> MappingStats:
         """Seed from the current keyframe (`keyframes[-1]`), then optimise over the submap's keyframes."""

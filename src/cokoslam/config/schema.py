@@ -161,6 +161,8 @@ class CompactionConfig(Section):
     finalize_kappa: float = Field(0.68, gt=0, le=1, description="finalize phase: keep this fraction of the submap's Gaussians")
     finalize_start: float = Field(0.0, ge=0, le=1, description="finalize phase: ADMM window start (fraction of its steps)")
     finalize_end: float = Field(0.4, ge=0, le=1, description="finalize phase: window end; the remaining steps let the kept Gaussians recover")
+    finalize_keyframes_per_iteration: int | None = Field(
+        None, ge=0, description="finalize phase: random keyframes rendered per step (0 = all); null: mapping.keyframes_per_iteration")
     delta: float = Field(5e-4, gt=0, description="ADMM penalty parameter")
     kappa: float = Field(0.95, gt=0, le=1, description="target: keep this fraction of the Gaussians per mapping call")
     epsilon: float = Field(0.005, ge=0, description="stop when ||a - z||^2 <= epsilon")

@@ -14,7 +14,10 @@
 #   of 61.9k Gaussians for 0.9 dB less keyframe PSNR, 31.95 vs 32.86 dB, so the denser seeding stays).
 #   On one core a mapping step at 320x240 costs ~50-70 ms, so the reference's budget would run at
 #   ~0.1 frames/s;
-# - compaction: once per finished submap, 150 steps (compaction section's defaults otherwise).
+# - compaction: once per finished submap, 250 steps of one random keyframe each (the reference: 300
+#   steps over all keyframes). At about the same time, 1 view a step gave +0.5 dB at the keyframes
+#   over 150 steps of 2 views (benchmarks/bm_agent.py; BENCHMARKS.md "Compaction's finalize
+#   steps"); 250 is the curve's knee (200: -0.7 dB, 300: +0.07 dB).
 # Measured: benchmarks/bm_agent.py (BENCHMARKS.md).
 name: synthetic
 dataset:
@@ -36,7 +39,8 @@ mapping:
   new_submap_gradient_points: 1600
   keyframes_per_iteration: 2
 compaction:
-  finalize_iterations: 150
+  finalize_iterations: 250
+  finalize_keyframes_per_iteration: 1
 registration:
   # The metric registration parameters x8 (measured at 160x120 mapping, ~4.5 m median depth:
   # 4 -> fitness too low, no loop; 1 -> no loop and 806 s of RANSAC; 8 -> agent 1 within
