@@ -74,7 +74,7 @@ def main() -> int:
     from cokoslam.agent.run import run_agent
     from cokoslam.config import load_config
     from cokoslam.datasets import load_dataset
-    from cokoslam.evaluation.agent_eval import submap_held_out_metrics, submap_render_metrics, trajectory_ate_cm
+    from cokoslam.evaluation.agent_eval import agent_held_out_views, submap_held_out_metrics, submap_render_metrics, trajectory_ate_cm
     from cokoslam.synth import generate_dataset, matches_manifest
 
     if not matches_manifest(args.scene, agents=2, frames=300, width=320, height=240, seed=0, depth_noise=False):
@@ -92,8 +92,9 @@ def main() -> int:
         with tempfile.TemporaryDirectory() as tmp:
             result, agent, writer = run_agent(cfg, seq, args.agent, Path(tmp), "bench", progress=False)
             render = submap_render_metrics(writer.messages, seq, render_config(cfg)).to_dict()
-            held_out = submap_held_out_metrics(writer.messages, agent.poses, seq, ds.test_views[args.agent],
-                                               ds.gt_world_from_agent[args.agent], render_config(cfg)).to_dict()
+            views = agent_held_out_views(agent.poses, ds, args.agent)
+            held_out = submap_held_out_metrics(writer.messages, views, ds.test_views[args.agent].frames if views else None,
+                                               render_config(cfg)).to_dict()
         stages = {k: v["seconds"] / result.frames for k, v in agent.timer.as_dict().items()}
         w, h = seq.intrinsics.width, seq.intrinsics.height
         rows.append({"variant": name, "mapping_size": f"{w}x{h}", "stride": cfg.dataset.stride, "frames": result.frames,

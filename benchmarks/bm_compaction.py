@@ -115,13 +115,15 @@ def install_admm_recorder(record: AdmmRecord) -> None:
 def held_out_psnr(messages: list[SubmapMessage], agent: Agent, ds: MultiAgentDataset, agent_id: int,
                   render_cfg: RasterSettings) -> tuple[dict, list[str]]:
     """Agent 0's sent submaps stacked in its own frame, at its held-out test views
-    (evaluation.agent_eval.submap_held_out_metrics: the views' GT poses carried into the agent's
-    frame through the rigid alignment of its trajectory onto ground truth)."""
-    from cokoslam.evaluation.agent_eval import submap_held_out_metrics
+    (evaluation.agent_eval: the views' GT poses carried into the agent's frame through the rigid
+    alignment of its trajectory onto ground truth)."""
+    from cokoslam.evaluation.agent_eval import agent_held_out_views, submap_held_out_metrics
 
-    m = submap_held_out_metrics(messages, agent.poses, ds.agents[agent_id], ds.test_views[agent_id],
-                                ds.gt_world_from_agent[agent_id], render_cfg)
-    return ({"psnr": m.psnr, "views": m.views} if m.views else {}), []
+    views = agent_held_out_views(agent.poses, ds, agent_id)
+    if not views:
+        return {}, ["no held-out test views next to the processed frames"]
+    m = submap_held_out_metrics(messages, views, ds.test_views[agent_id].frames, render_cfg)
+    return {"psnr": m.psnr, "views": m.views}, []
 
 
 def run_variant(variant: Variant, scene: Path, frames: int, agent_id: int, threads: int, extra: list[str]) -> dict:

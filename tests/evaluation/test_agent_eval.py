@@ -1,14 +1,14 @@
 """The agent's own submaps at its held-out test views: the pose chain from the ground-truth world
 into the agent's (estimated) frame, and coverage told apart from fit."""
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
-import pytest
 import torch
 
 from cokoslam.datasets import load_dataset
-from cokoslam.evaluation.agent_eval import submap_held_out_metrics
+from cokoslam.evaluation.agent_eval import agent_held_out_views, submap_held_out_metrics
 from cokoslam.gaussians.model import rgb_to_sh
 from cokoslam.geometry.projection import backproject_pixels
 from cokoslam.geometry.se3 import invert, transform_points
@@ -37,8 +37,8 @@ def _submap_of_view(rgb: np.ndarray, depth: np.ndarray, T_wc: np.ndarray, K: np.
 
 
 def _metrics(tiny_scene, B: np.ndarray, rows: slice = slice(None), wrong_world: bool = False):
-    """Test view 0 rendered by a map made from its own images, with the estimate (and the map) in
-    the ground truth's frame moved by B, as an agent's frame is its own."""
+    """Test view 0 rendered by a map made from its own images, through agent_held_out_views, with
+    the estimate (and the map) in the ground truth's frame moved by B, as an agent's frame is its own."""
     ds = load_dataset("auto", tiny_scene)
     seq, tv = ds.agents[0], ds.test_views[0]
     W = ds.gt_world_from_agent[0]
@@ -46,8 +46,11 @@ def _metrics(tiny_scene, B: np.ndarray, rows: slice = slice(None), wrong_world: 
     view = tv.frames[0]
     T_view = B @ invert(W) @ tv.world_poses[0]  # the test view in the estimate's frame
     submap = _submap_of_view(view.rgb, view.depth, T_view, seq.intrinsics.K, seq.intrinsics, rows)
-    one = SimpleNamespace(frames=[view], world_poses=tv.world_poses[:1], source_frames=tv.source_frames[:1])
-    return submap_held_out_metrics([submap], poses, seq, one, np.eye(4) if wrong_world else W, RasterSettings(num_threads=1))
+    if wrong_world:  # the agent's first frame in the world forgotten
+        ds = dataclasses.replace(ds, gt_world_from_agent={a: np.eye(4) for a in ds.agents})
+    views = agent_held_out_views(poses, ds, 0)
+    assert [v.frame for v in views] == list(range(len(tv.frames)))  # all next to a frame of the whole path
+    return submap_held_out_metrics([submap], views[:1], tv.frames, RasterSettings(num_threads=1))
 
 
 def test_a_map_made_from_a_test_view_renders_it_back_through_the_pose_chain(tiny_scene):
