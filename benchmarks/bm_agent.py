@@ -51,6 +51,8 @@ VARIANTS = {
     # The descriptor's matrix products in float32 and in bfloat16 (keyframing.descriptor_precision).
     "fp32": ("CPU default, float32 descriptor", ["keyframing.descriptor_precision=float32"]),
     "bf16": ("CPU default, bfloat16 descriptor", ["keyframing.descriptor_precision=bfloat16"]),
+    # A keyframe seeds its edge pixels and a quarter of its other unexplained pixels (mapping.keyframe_seed_fraction).
+    "sparse": ("CPU default, a quarter of a keyframe's seeds off edges", ["mapping.keyframe_seed_fraction=0.25"]),
 }
 
 

@@ -111,3 +111,35 @@ def test_finalize_renders_the_configured_views_per_step(tiny_seq):
         mapper._render = render
         assert stats.iterations == 6 and len(seen) == 6 * expected
         assert all(len(set(seen[i:i + expected])) == expected for i in range(0, len(seen), expected))  # distinct views in a step
+
+
+def test_keyframe_seeds_the_configured_fraction_of_unexplained_pixels(tiny_seq):
+    """mapping.keyframe_seed_fraction: every unexplained pixel on an image edge and a random fraction
+    of the others (1.0: all of them, the reference), with larger initial scales where the seeds are sparser."""
+    import dataclasses
+
+    cfg, mapper, model, kf0, _ = mapped_first_frame(tiny_seq, iterations=20)
+    kf = keyframe(tiny_seq[4], tiny_seq.gt_poses[4])
+    full = mapper.keyframe_pixels(model, kf)
+    assert len(full) > 200  # frame 4 sees area frame 0 did not
+    on_edge = mapper._edge_mask(kf)[full]
+    assert 0 < on_edge.sum() < 0.5 * len(full)
+
+    def sparse_mapper(edges):
+        p = dataclasses.replace(mapper.p, keyframe_seed_fraction=0.25, keyframe_seed_edges=edges)
+        return Mapper(p, tiny_seq.intrinsics, mapper.render_cfg, None, seed=0)
+
+    uniform = sparse_mapper(False).keyframe_pixels(model, kf)
+    assert len(uniform) == round(0.25 * len(full))
+    with_edges = sparse_mapper(True).keyframe_pixels(model, kf)
+    assert len(with_edges) == on_edge.sum() + round(0.25 * (~on_edge).sum())
+    assert np.isin(full[on_edge], with_edges).all()
+    for pixels in (uniform, with_edges):
+        assert np.isin(pixels, full).all() and len(np.unique(pixels)) == len(pixels)
+    grown = {}
+    for name, pixels in (("full", full), ("uniform", uniform)):
+        g = GaussianModel.from_raw(model.params)
+        n0 = len(g)
+        assert mapper.seed(g, kf, pixels) == len(pixels)
+        grown[name] = g.scales[n0:].detach().median()
+    assert grown["uniform"] > 1.4 * grown["full"]  # 3-NN spacing of a quarter of the points: about 2x

@@ -46,6 +46,8 @@ class MapperParams:
     new_submap_iterations: int
     new_submap_points: int
     new_submap_gradient_points: int
+    keyframe_seed_fraction: float
+    keyframe_seed_edges: bool
     seed_alpha_threshold: float
     seed_depth_outlier_factor: float
     seed_depth_factor: float
@@ -122,6 +124,14 @@ class Mapper:
         colors = kf.rgb.cpu().numpy().reshape(-1, 3)[pixels]
         return world, colors
 
+    @staticmethod
+    def _edge_mask(kf: Keyframe, gray: np.ndarray | None = None) -> np.ndarray:
+        """[H*W] bool: Canny edges of the colour image, dilated by a 2x2 kernel (the reference's edge seeds)."""
+        if gray is None:
+            gray = cv2.cvtColor((kf.rgb.cpu().numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+        edges = cv2.dilate(cv2.Canny(gray, 100, 200, apertureSize=3, L2gradient=True), np.ones((2, 2), np.uint8))
+        return edges.reshape(-1) > 0
+
     def new_submap_pixels(self, kf: Keyframe) -> np.ndarray:
         """Random + gradient-weighted + edge pixels with valid depth (flat indices, unique)."""
         depth = kf.depth.cpu().numpy()
@@ -135,8 +145,7 @@ class Mapper:
             mag = np.sqrt(gx * gx + gy * gy).reshape(-1).astype(np.float64)
             if mag.sum() > 0:
                 chosen.append(self._rng.choice(n_pix, size=self.p.new_submap_gradient_points, replace=True, p=mag / mag.sum()))
-        edges = cv2.dilate(cv2.Canny(gray, 100, 200, apertureSize=3, L2gradient=True), np.ones((2, 2), np.uint8))
-        chosen.append(np.flatnonzero(edges.reshape(-1)))
+        chosen.append(np.flatnonzero(self._edge_mask(kf, gray)))
         pixels = np.unique(np.concatenate(chosen))
         return pixels[valid[pixels]]
 
@@ -151,7 +160,13 @@ class Mapper:
         err = np.abs(rendered - gt)
         med = np.median(err[valid]) if valid.any() else 0.0
         behind = (rendered > gt) & (err > self.p.seed_depth_outlier_factor * med)
-        return np.flatnonzero(((alpha < self.p.seed_alpha_threshold) | behind) & valid)
+        pixels = np.flatnonzero(((alpha < self.p.seed_alpha_threshold) | behind) & valid)
+        if self.p.keyframe_seed_fraction < 1.0 and len(pixels):
+            edge = self._edge_mask(kf)[pixels] if self.p.keyframe_seed_edges else np.zeros(len(pixels), bool)
+            rest = pixels[~edge]
+            keep = round(self.p.keyframe_seed_fraction * len(rest))
+            pixels = np.sort(np.concatenate([pixels[edge], self._rng.choice(rest, size=keep, replace=False)]))
+        return pixels
 
     def seed(self, model: GaussianModel, kf: Keyframe, pixels: np.ndarray) -> int:
         """Add Gaussians at back-projected pixels; isotropic scale from the 3-NN distance."""

@@ -116,6 +116,8 @@ class MappingConfig(Section):
     new_submap_iterations: int = Field(1000, ge=0, description="iterations for the first keyframe of a new submap")
     new_submap_points: int = Field(60000, ge=0, description="random pixels seeded for a new submap")
     new_submap_gradient_points: int = Field(5000, ge=0, description="gradient-weighted pixels seeded for a new submap")
+    keyframe_seed_fraction: float = Field(1.0, gt=0, le=1, description="a keyframe of an existing submap seeds this random fraction of the pixels it does not explain (1 = all of them, the reference)")
+    keyframe_seed_edges: bool = Field(True, description="with keyframe_seed_fraction < 1: keep every unexplained pixel on an image edge (Canny, as a new submap seeds) and sample the fraction from the rest")
     seed_alpha_threshold: float = Field(0.6, ge=0, le=1, description="seed where rendered alpha is below this")
     seed_depth_outlier_factor: float = Field(40.0, gt=0, description="seed where rendered depth is behind by more than this x median error")
     seed_depth_factor: float = Field(1.005, gt=0, description="back-project seeds slightly behind the surface")
