@@ -52,7 +52,7 @@ VARIANTS = {
     "fp32": ("CPU default, float32 descriptor", ["keyframing.descriptor_precision=float32"]),
     "bf16": ("CPU default, bfloat16 descriptor", ["keyframing.descriptor_precision=bfloat16"]),
     # A keyframe seeds its edge pixels and a quarter of its other unexplained pixels (mapping.keyframe_seed_fraction).
-    "sparse": ("CPU default, a quarter of a keyframe's seeds off edges", ["mapping.keyframe_seed_fraction=0.25"]),
+    "sparse": ("CPU default, keyframe seeds: edges + a quarter of the rest", ["mapping.keyframe_seed_fraction=0.25"]),
 }
 
 

@@ -122,7 +122,7 @@ def test_keyframe_seeds_the_configured_fraction_of_unexplained_pixels(tiny_seq):
     kf = keyframe(tiny_seq[4], tiny_seq.gt_poses[4])
     full = mapper.keyframe_pixels(model, kf)
     assert len(full) > 200  # frame 4 sees area frame 0 did not
-    on_edge = mapper._edge_mask(kf)[full]
+    on_edge = mapper._edge_mask(mapper._gray(kf))[full]
     assert 0 < on_edge.sum() < 0.5 * len(full)
 
     def sparse_mapper(edges):

@@ -125,10 +125,13 @@ class Mapper:
         return world, colors
 
     @staticmethod
-    def _edge_mask(kf: Keyframe, gray: np.ndarray | None = None) -> np.ndarray:
-        """[H*W] bool: Canny edges of the colour image, dilated by a 2x2 kernel (the reference's edge seeds)."""
-        if gray is None:
-            gray = cv2.cvtColor((kf.rgb.cpu().numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+    def _gray(kf: Keyframe) -> np.ndarray:
+        """[H, W] uint8 grey image of the keyframe's colour."""
+        return cv2.cvtColor((kf.rgb.cpu().numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+
+    @staticmethod
+    def _edge_mask(gray: np.ndarray) -> np.ndarray:
+        """[H*W] bool: Canny edges of a grey image, dilated by a 2x2 kernel (the reference's edge seeds)."""
         edges = cv2.dilate(cv2.Canny(gray, 100, 200, apertureSize=3, L2gradient=True), np.ones((2, 2), np.uint8))
         return edges.reshape(-1) > 0
 
@@ -137,7 +140,7 @@ class Mapper:
         depth = kf.depth.cpu().numpy()
         valid = (depth.reshape(-1) > 0)
         n_pix = valid.size
-        gray = cv2.cvtColor((kf.rgb.cpu().numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+        gray = self._gray(kf)
         chosen = [self._rng.choice(n_pix, size=min(self.p.new_submap_points, n_pix), replace=False)]
         if self.p.new_submap_gradient_points > 0:
             gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
@@ -145,13 +148,15 @@ class Mapper:
             mag = np.sqrt(gx * gx + gy * gy).reshape(-1).astype(np.float64)
             if mag.sum() > 0:
                 chosen.append(self._rng.choice(n_pix, size=self.p.new_submap_gradient_points, replace=True, p=mag / mag.sum()))
-        chosen.append(np.flatnonzero(self._edge_mask(kf, gray)))
+        chosen.append(np.flatnonzero(self._edge_mask(gray)))
         pixels = np.unique(np.concatenate(chosen))
         return pixels[valid[pixels]]
 
     @torch.no_grad()
     def keyframe_pixels(self, model: GaussianModel, kf: Keyframe) -> np.ndarray:
-        """Pixels the submap does not explain: low alpha, or the measured surface in front of the rendered one."""
+        """Pixels the submap does not explain: low alpha, or the measured surface in front of the rendered one.
+        With mapping.keyframe_seed_fraction < 1 only that random fraction of them (plus, with
+        keyframe_seed_edges, all of them on image edges)."""
         out = self._render(model, kf)
         alpha = out.alpha.cpu().numpy().reshape(-1)
         gt = kf.depth.cpu().numpy().reshape(-1)
@@ -162,7 +167,7 @@ class Mapper:
         behind = (rendered > gt) & (err > self.p.seed_depth_outlier_factor * med)
         pixels = np.flatnonzero(((alpha < self.p.seed_alpha_threshold) | behind) & valid)
         if self.p.keyframe_seed_fraction < 1.0 and len(pixels):
-            edge = self._edge_mask(kf)[pixels] if self.p.keyframe_seed_edges else np.zeros(len(pixels), bool)
+            edge = self._edge_mask(self._gray(kf))[pixels] if self.p.keyframe_seed_edges else np.zeros(len(pixels), bool)
             rest = pixels[~edge]
             keep = round(self.p.keyframe_seed_fraction * len(rest))
             pixels = np.sort(np.concatenate([pixels[edge], self._rng.choice(rest, size=keep, replace=False)]))
