@@ -94,7 +94,8 @@ def _wall_submaps():
 def test_merge_refinement_on_cuda():
     from cokoslam.config import load_config
     from cokoslam.rasterizer import RasterSettings
-    from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
+    from cokoslam.server.merge import merge_submaps
+    from cokoslam.server.refine import RefineParams, carve_free_space, refine, refine_targets
     from cokoslam.server.pipeline import server_params
 
     assert server_params(load_config("synthetic", ["merge.device=cuda"])).refine.device.type == "cuda"

@@ -1,5 +1,7 @@
 """Coarse merge (positions and orientations moved by each submap's correction) and refinement."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -8,15 +10,9 @@ from scipy.spatial.transform import Rotation
 from cokoslam.gaussians.model import rgb_to_sh
 from cokoslam.geometry.se3 import invert, make_pose, quat_wxyz_to_rotmat
 from cokoslam.rasterizer import RasterSettings
-from cokoslam.server.merge import (
-    RefineParams,
-    merge_submaps,
-    refine,
-    refine_targets,
-    submap_correction,
-    target_psnr,
-    transform_raw,
-)
+from cokoslam.server.merge import merge_submaps, submap_correction, transform_raw
+from cokoslam.server.refine import RefineParams, gather_rows, half_resolution, refine, refine_targets, target_psnr
+from cokoslam.server.refine import _render as render_raw
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
@@ -149,6 +145,24 @@ def test_refine_budget_grows_with_the_views_and_scales_move_only_when_asked():
     assert np.abs(moved["log_scales"] - g["log_scales"]).max() > 1e-3
 
 
+def test_gather_rows_matches_indexing_with_float64_gradients():
+    """The refinement's frustum gather: the same values and gradients as x[index] (rows never
+    gathered get zero), checked in float64 by finite differences too."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(50, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    index = torch.randperm(50, generator=g)[:17].sort().values
+    w = torch.randn(17, 3, dtype=torch.float64, generator=g)
+    (grad_ref,) = torch.autograd.grad((x[index] * w).sum(), x)
+    y = gather_rows(x, index)
+    (grad,) = torch.autograd.grad((y * w).sum(), x)
+    assert torch.equal(y, x[index])
+    assert torch.equal(grad, grad_ref)
+    assert torch.count_nonzero(grad.abs().sum(1)) == 17
+    assert torch.autograd.gradcheck(lambda t: gather_rows(t, index), (x,))
+    x1 = torch.randn(8, dtype=torch.float64, requires_grad=True)  # one-dimensional rows (opacity logits)
+    assert torch.autograd.gradcheck(lambda t: gather_rows(t, torch.tensor([6, 1, 3])), (x1,))
+
+
 def test_refine_with_nothing_to_do():
     res = refine({k: v[:0] for k, v in random_raw(1, np.random.default_rng(0)).items()}, [], RefineParams(5, 1e-3, 1e-2, 0.005), RasterSettings())
     assert res.pruned == 0 and len(res.gaussians["means"]) == 0 and res.psnr_before is None
@@ -165,7 +179,7 @@ def test_merge_of_nothing(n):
 def test_free_space_carving_drops_only_other_submaps_gaussians_in_front_of_an_observed_surface():
     import torch
 
-    from cokoslam.server.merge import RefineView, carve_free_space
+    from cokoslam.server.refine import RefineView, carve_free_space
     from cokoslam.types import Intrinsics
 
     intr = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
@@ -180,3 +194,39 @@ def test_free_space_carving_drops_only_other_submaps_gaussians_in_front_of_an_ob
     assert keep.tolist() == [False, True, True, True, True, True]
     dedupe = carve_free_space(g, source, [(0, 0), (0, 1)], [view], margin_m=0.05, relative_margin=0.02, dedupe_later=True)
     assert dedupe.tolist() == [False, False, True, True, True, False]  # the later submap's copy of the wall goes too
+
+
+def test_half_resolution_view_is_the_half_size_camera_with_block_averaged_targets():
+    """A coarse refinement view: rendering the map with its intrinsics gives about the 2x2 average of
+    the full-size render (the camera is the same, pixel centres included), and a block is in the
+    mask only when its four pixels are."""
+    rng = np.random.default_rng(6)
+    msgs = scene_submaps(rng, None)[:1]
+    merged = merge_submaps(msgs, {(0, 0): msgs[0].anchor_pose}, 0.005)
+    view = refine_targets(msgs, merged.corrections, RasterSettings(), 0.5)[0]
+    view.mask[3, 5] = False  # block (1, 2)
+    half = half_resolution(view)
+    assert (half.intrinsics.width, half.intrinsics.height) == (INTR.width // 2, INTR.height // 2)
+    assert half.rgb.shape == (INTR.height // 2, INTR.width // 2, 3) and half.depth.shape == half.mask.shape
+    assert not half.mask[1, 2] and half.mask.sum() == view.mask.reshape(24, 2, 32, 2).all(3).all(1).sum()
+    torch.testing.assert_close(half.rgb[4, 7], view.rgb[8:10, 14:16].mean((0, 1)))
+    p = {k: torch.from_numpy(v) for k, v in merged.gaussians.items()}
+    rendered = render_raw(p, half.intrinsics, half.viewmat, RasterSettings())
+    both = half.mask & (rendered.alpha > 0.99)
+    assert both.float().mean() > 0.5
+    error = (rendered.rgb - half.rgb).abs().mean(-1)[both].mean().item()
+    shifted = dataclasses.replace(half.intrinsics, cx=half.intrinsics.cx + 0.5, cy=half.intrinsics.cy + 0.5)  # the wrong pixel centres
+    error_shifted = (render_raw(p, shifted, half.viewmat, RasterSettings()).rgb - half.rgb).abs().mean(-1)[both].mean().item()
+    assert error < 0.02 and error < 0.5 * error_shifted, (error, error_shifted)  # measured 0.009 and 0.039
+
+
+def test_refine_with_coarse_steps_still_fits_the_targets():
+    rng = np.random.default_rng(7)
+    msgs = scene_submaps(rng, None)
+    merged = merge_submaps(msgs, {(0, s): m.anchor_pose for s, m in enumerate(msgs)}, 0.005)
+    views = refine_targets(msgs, merged.corrections, RasterSettings(), target_min_alpha=0.9)
+    spoiled = {k: v.copy() for k, v in merged.gaussians.items()}
+    spoiled["f_dc"] += rng.normal(scale=0.5, size=spoiled["f_dc"].shape).astype(np.float32)
+    res = refine(spoiled, views, RefineParams(iterations=40, lr_means=1e-3, lr_colors=0.02, prune_opacity=0.0, eval_views=4,
+                                              coarse_fraction=0.5), RasterSettings())
+    assert res.psnr_after >= res.psnr_before + 1.0, (res.psnr_before, res.psnr_after)

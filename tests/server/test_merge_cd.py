@@ -20,8 +20,9 @@ from cokoslam.gaussians.model import GaussianModel, rgb_to_sh
 from cokoslam.geometry.se3 import make_pose
 from cokoslam.rasterizer import RasterSettings
 from cokoslam.server.clouds import anchor_surface
-from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets, target_psnr, transform_raw
-from cokoslam.server.merge import _render as render_raw
+from cokoslam.server.merge import merge_submaps, transform_raw
+from cokoslam.server.refine import RefineParams, carve_free_space, refine, refine_targets, target_psnr
+from cokoslam.server.refine import _render as render_raw
 from cokoslam.server.pipeline import cd_companions
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics

@@ -12,7 +12,7 @@ from cokoslam.config.schema import CokoConfig
 from cokoslam.gaussians.model import rgb_to_sh
 from cokoslam.gaussians.ply import read_ply
 from cokoslam.geometry.se3 import invert, make_pose, quat_wxyz_to_rotmat, rotation_angle_deg
-from cokoslam.server.merge import RefineParams
+from cokoslam.server.refine import RefineParams
 from cokoslam.server.pipeline import LoopParams, PoseGraphParams, ServerParams, ServerPipeline
 from cokoslam.server.registration import RegistrationParams
 from cokoslam.transport.messages import SubmapMessage

@@ -254,7 +254,7 @@ class MergeConfig(Section):
     min_opacity: float = Field(0.005, ge=0, lt=1, description="drop Gaussians below this opacity when merging")
     carve_margin: float = Field(0.05, ge=0, description="metres: drop Gaussians of one submap floating this far in front of a surface another submap observed (0 = off)")
     carve_relative_margin: float = Field(0.02, ge=0, description="... or this fraction of that surface's depth, whichever is larger")
-    carve_dedupe: bool = Field(False, description="also drop later submaps' Gaussians on surfaces an earlier submap observed (server/merge.py)")
+    carve_dedupe: bool = Field(False, description="also drop later submaps' Gaussians on surfaces an earlier submap observed (server/refine.py)")
     refine_iterations: int = Field(3000, ge=0)
     refine_min_passes: float = Field(
         0.0, ge=0, description="at least this many passes over the merged submaps' keyframe views (steps = max(refine_iterations, "
@@ -263,6 +263,10 @@ class MergeConfig(Section):
     refine_lr_colors: float = Field(2.5e-3, gt=0)
     refine_lr_opacities: float = Field(0.0, ge=0, description="0 = colour and position only (the paper)")
     refine_lr_scales: float = Field(0.0, ge=0, description="log-scales refined too at this rate (0 = fixed, as the paper)")
+    refine_coarse_fraction: float = Field(
+        0.0, ge=0, le=1, description="the first this fraction of the refinement steps render at half resolution against 2x2-averaged "
+        "targets; 0 = every step at full resolution, as the paper. Measured on the demo's map (benchmarks/bm_refine.py): a half-size "
+        "step costs ~80 % of a full one (per-Gaussian work dominates), 0.5 saved 6-19 % of the time for -0.14 dB at the keyframes")
     prune_opacity: float = Field(0.005, ge=0, lt=1)
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="where the merged map's refinement runs: auto = CUDA when a GPU and gsplat are there, else CPU; cuda fails without them")

@@ -44,8 +44,9 @@ from cokoslam.server.clouds import log_point_spacing, submap_colored_cloud, voxe
 from cokoslam.server.keypoints import KeypointView, match_keypoints, submap_keypoints
 from cokoslam.server.live_view import ServerLiveView
 from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
-from cokoslam.server.merge import RefineParams, carve_free_space, merge_submaps, refine, refine_targets
+from cokoslam.server.merge import merge_submaps
 from cokoslam.server.pose_graph import LoopEdge, PoseGraph, PoseGraphResult
+from cokoslam.server.refine import RefineParams, carve_free_space, refine, refine_targets
 from cokoslam.server.registration import RegistrationParams, register, register_from_guess
 from cokoslam.transport.messages import PoseCorrectionMessage, SubmapMessage
 
@@ -103,8 +104,8 @@ class ServerParams:
     carve_dedupe: bool
     registration_method: str = schema_default(RegistrationConfig, "method")  # "global" | "icp_from_odometry" (the magic baseline)
     carve_margin_m: float = schema_default(MergeConfig, "carve_margin")  # merge: free-space carving margin (0 = off)
-    cd_companions: bool = True  # merge: a cd submap's targets rendered with its agent's next submap (merge.refine_targets)
-    cd_companion_rule: str = "whole"  # whole | surface | mask (merge.refine_targets)
+    cd_companions: bool = True  # merge: a cd submap's targets rendered with its agent's next submap (refine.refine_targets)
+    cd_companion_rule: str = "whole"  # whole | surface | mask (refine.refine_targets)
     cd_companion_relative_pose: bool = True
 
 
@@ -117,7 +118,8 @@ def server_params(cfg, refine_iterations: int | None = None, rd_views: int | Non
     reg = from_section(RegistrationParams, r, seed=cfg.seed).scaled(r.scene_scale)
     iterations = m.refine_iterations if refine_iterations is None else refine_iterations
     ref = RefineParams(iterations=iterations, lr_means=m.refine_lr_means, lr_colors=m.refine_lr_colors, prune_opacity=m.prune_opacity,
-                       lr_opacity=m.refine_lr_opacities, lr_scales=m.refine_lr_scales, min_passes=m.refine_min_passes, seed=cfg.seed,
+                       lr_opacity=m.refine_lr_opacities, lr_scales=m.refine_lr_scales, min_passes=m.refine_min_passes,
+                       coarse_fraction=m.refine_coarse_fraction, seed=cfg.seed,
                        device=resolve_device(m.device, cfg.raster.backend, key="merge.device"))
     params = ServerParams(from_section(LoopParams, cfg.server), reg, from_section(PoseGraphParams, cfg.pose_graph), ref, m.min_opacity,
                           r.rd_min_alpha, r.rd_views if rd_views is None else rd_views, r.rd_normalize_depth, r.color_check,
