@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA, keep_count, prox_keep_top, update_multiplier
+from cokoslam.agent.compaction import CompactionSchedule, GaussianSPA, keep_count, prox_keep_top, prox_keep_top_sorted, update_multiplier
 
 
 def test_keep_count_small_n_removes_nothing():
@@ -30,6 +30,17 @@ def test_prox_ties_keep_exactly_k_by_index():
     z = prox_keep_top(v, 2)
     assert torch.equal(z, torch.tensor([0.5, 0.0, 0.5, 0.0]))
     assert int((z != 0).sum()) == 2
+
+
+def test_prox_selection_equals_the_stable_sort_on_random_values_with_ties():
+    g = torch.Generator().manual_seed(0)
+    for trial in range(200):
+        n = int(torch.randint(1, 300, (1,), generator=g))
+        v = torch.randn(n, generator=g, dtype=torch.float64 if trial % 2 else torch.float32)
+        if trial % 3 == 0:  # few distinct values: many ties at the threshold
+            v = (v * 2).round() / 2
+        for k in (0, 1, n // 3, n // 2, n - 1, n, n + 2):
+            assert torch.equal(prox_keep_top(v, k), prox_keep_top_sorted(v, k)), (trial, n, k)
 
 
 def test_multiplier_update():

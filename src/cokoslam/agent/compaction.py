@@ -7,7 +7,8 @@ Within a window of a mapping call (by default 70 % to 95 % of its iterations):
   * the window ends early when ||a - z||^2 <= epsilon;
 and at the window's end the Gaussians whose z is zero are removed.
 
-`prox_keep_top` and `update_multiplier` are the two maths steps, unit-tested on hand-checked cases.
+`prox_keep_top` and `update_multiplier` are the two maths steps, unit-tested on hand-checked cases
+(and `prox_keep_top` against its sorting twin on random values with ties).
 """
 
 from __future__ import annotations
@@ -40,8 +41,21 @@ def prox_keep_top(v: torch.Tensor, k: int) -> torch.Tensor:
     z = torch.zeros_like(v)
     if k <= 0:
         return z
-    # Stable descending order: sort the negated values stably (ties keep index order).
-    order = torch.sort(-v, stable=True).indices[:k]
+    # The k-th largest value by selection, O(n) instead of a full sort at every compaction step:
+    # every entry above it is kept, and of those equal to it the first ones by index that make k,
+    # the same set as a stable descending sort (prox_keep_top_sorted, the tests' twin).
+    threshold = torch.kthvalue(v, n - k + 1).values
+    above = v > threshold
+    tied = v == threshold
+    keep = above | (tied & (torch.cumsum(tied, 0) <= k - int(above.sum())))
+    z[keep] = v[keep]
+    return z
+
+
+def prox_keep_top_sorted(v: torch.Tensor, k: int) -> torch.Tensor:
+    """The reference twin of prox_keep_top: a stable sort of the negated values (ties keep index order)."""
+    z = torch.zeros_like(v)
+    order = torch.sort(-v, stable=True).indices[: max(k, 0)]
     z[order] = v[order]
     return z
 
