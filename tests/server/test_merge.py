@@ -128,11 +128,15 @@ def test_refine_targets_use_corrected_poses():
     np.testing.assert_allclose(invert(views[0].viewmat.double().numpy()), X @ msgs[0].keyframe_poses[0], atol=1e-5)
 
 
-def test_refine_budget_grows_with_the_views_and_scales_move_only_when_asked():
-    rng = np.random.default_rng(5)
+def merged_scene_views(rng):
+    """The scene's submaps merged at their own anchors, and their refinement targets."""
     msgs = scene_submaps(rng, None)
     merged = merge_submaps(msgs, {(0, s): m.anchor_pose for s, m in enumerate(msgs)}, 0.005)
-    views = refine_targets(msgs, merged.corrections, RasterSettings(), target_min_alpha=0.9)
+    return merged, refine_targets(msgs, merged.corrections, RasterSettings(), target_min_alpha=0.9)
+
+
+def test_refine_budget_grows_with_the_views_and_scales_move_only_when_asked():
+    merged, views = merged_scene_views(np.random.default_rng(5))
     g = {k: v.copy() for k, v in merged.gaussians.items()}
     g["f_dc"] += 0.3
     base = dict(lr_means=1e-3, lr_colors=0.02, prune_opacity=0.0, eval_views=0)
@@ -222,9 +226,7 @@ def test_half_resolution_view_is_the_half_size_camera_with_block_averaged_target
 
 def test_refine_with_coarse_steps_still_fits_the_targets():
     rng = np.random.default_rng(7)
-    msgs = scene_submaps(rng, None)
-    merged = merge_submaps(msgs, {(0, s): m.anchor_pose for s, m in enumerate(msgs)}, 0.005)
-    views = refine_targets(msgs, merged.corrections, RasterSettings(), target_min_alpha=0.9)
+    merged, views = merged_scene_views(rng)
     spoiled = {k: v.copy() for k, v in merged.gaussians.items()}
     spoiled["f_dc"] += rng.normal(scale=0.5, size=spoiled["f_dc"].shape).astype(np.float32)
     res = refine(spoiled, views, RefineParams(iterations=40, lr_means=1e-3, lr_colors=0.02, prune_opacity=0.0, eval_views=4,
