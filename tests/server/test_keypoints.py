@@ -110,3 +110,13 @@ def test_too_few_keypoint_inliers_fall_back_to_fpfh():
     assert res.coarse == "fpfh" and res.keypoint_inliers < 20
     assert res.accepted, res.reason
     assert np.linalg.norm(err[:3, 3]) < 0.02
+
+
+def test_without_the_fpfh_fallback_too_few_keypoint_inliers_reject_the_pair():
+    rng = np.random.default_rng(3)
+    target = room_cloud(rng)
+    source = transform_points(target, invert(big_transform())) + rng.normal(scale=0.002, size=target.shape)
+    bad = (rng.uniform(-3, 3, (100, 3)), rng.uniform(-3, 3, (100, 3)))
+    res = register(source, target, RegistrationParams(ransac_iterations=20000, fpfh_fallback=False).scaled(3.0), keypoint_matches=bad)
+    assert not res.accepted and res.coarse == "keypoints" and res.keypoint_inliers < 20
+    assert "no FPFH fallback" in res.reason

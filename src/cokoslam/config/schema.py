@@ -222,6 +222,10 @@ class RegistrationConfig(Section):
         True, description="coarse pose from SIFT matches between the two submaps' rendered keyframes (our addition, server/keypoints.py), "
         "FPFH + RANSAC (the paper) only when they give fewer than min_keypoint_inliers; false: FPFH only")
     keypoint_ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio test for keypoint matches")
+    fpfh_fallback: bool = Field(
+        True, description="with keypoints: FPFH + RANSAC when the keypoints give fewer than min_keypoint_inliers (false: such a pair is "
+        "rejected without it). Measured on the synthetic scenes (7 demo runs): 0 of 34 fallback registrations accepted, 13-84 s of "
+        "registration each run (BENCHMARKS.md, \"The FPFH fallback\")")
     keypoint_distance: float = Field(0.0125, gt=0, description="RANSAC inlier distance of matched 3D keypoints (x scene_scale)")
     min_keypoint_inliers: int = Field(20, ge=3, description="keypoint RANSAC inliers a coarse pose needs to be used")
     min_relative_fitness: float = Field(

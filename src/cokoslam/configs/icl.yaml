@@ -27,3 +27,6 @@ tracking:
   lr_translation: 0.002
 registration:
   scene_scale: 4
+  # The paper's FPFH + RANSAC where the keypoints give too few inliers (the synthetic default drops
+  # it, measured on its own scenes only).
+  fpfh_fallback: true

@@ -47,6 +47,12 @@ registration:
   # 2.65 cm / 0.44 deg, benchmarks/bm_server.py). Kept at 320x240: the voxel and FPFH radii are
   # sizes in the scene (16 cm and 0.8 m), and the clouds are voxel-downsampled first.
   scene_scale: 8
+  # No FPFH + RANSAC fallback where the keypoint matches give too few inliers: such a pair is
+  # rejected. On these scenes the fallback never gave an accepted loop (0 of 34 over 7 demo runs)
+  # and took a third of the registration time beside the agents; replayed with it off, the same
+  # loops are accepted at the same poses (benchmarks/bm_server.py; BENCHMARKS.md "The FPFH
+  # fallback"). icl.yaml turns it back on: real data was not measured.
+  fpfh_fallback: false
 merge:
   # A CPU budget for the refinement (the reference runs 3000 steps on a GPU), with larger steps, and
   # opacities refined too, so Gaussians that one submap fitted and another's views contradict can

@@ -89,6 +89,7 @@ class RegistrationParams:
     color_tolerance: float
     min_color_agreement: float
     keypoints: bool  # the pipeline matches rendered-keyframe keypoints and passes them to `register`
+    fpfh_fallback: bool  # FPFH + RANSAC when the keypoint matches give too few inliers
     keypoint_ratio: float
     keypoint_distance: float
     min_keypoint_inliers: int
@@ -164,7 +165,8 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
 
     Colours [M, 3] in [0, 1], when given for both clouds, enable the colour check. `keypoint_matches`
     (source [m, 3], target [m, 3] matched 3D keypoints, server/keypoints.py): RANSAC on them gives
-    the coarse pose when it finds at least min_keypoint_inliers; otherwise FPFH + RANSAC does."""
+    the coarse pose when it finds at least min_keypoint_inliers; otherwise FPFH + RANSAC does
+    (with p.fpfh_fallback; without it the pair is rejected)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -179,6 +181,9 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
         T_kp, keypoint_inliers = keypoint_coarse_pose(*keypoint_matches, p)
         if keypoint_inliers >= p.min_keypoint_inliers:
             return _refine_and_check(src, tgt, T_kp, float("nan"), p, use_colors, t0, check_correction=True, keypoint_inliers=keypoint_inliers)
+        if not p.fpfh_fallback:
+            return replace(fail(f"{keypoint_inliers} keypoint inliers < {p.min_keypoint_inliers}, no FPFH fallback"), coarse="keypoints",
+                           keypoint_inliers=keypoint_inliers)
     src_down, src_fpfh = _features(src, p)
     tgt_down, tgt_fpfh = _features(tgt, p)
     if len(src_down.points) < 10 or len(tgt_down.points) < 10:
