@@ -16,6 +16,7 @@ variant with another random view order.
 Usage:
     .venv/bin/python benchmarks/bm_refine.py runs/demo-2a
     .venv/bin/python benchmarks/bm_refine.py RUN --variants before,shipped --variant "coarse 0.5:coarse_fraction=0.5" --seeds 0,1
+    .venv/bin/python benchmarks/bm_refine.py RUN --variants "" --stages 16,8,4   # the native stages' milliseconds only
 """
 
 from __future__ import annotations
@@ -57,6 +58,62 @@ def refinement_before_fast_steps():
         torch.optim.Adam, refine_module.gather_rows = adam, gather
 
 
+def native_stage_ms(g: dict, views: list, tile_sizes: list[int], threads: int, frustum_margin: float) -> list[dict]:
+    """Milliseconds of the rasterizer's native stages for every 10th refinement view of the coarse
+    map (its frustum subset, random colours), at full and half resolution, per tile size: where a
+    refinement step's render time goes (best of 3 per view, averaged over the views)."""
+    import torch
+
+    from cokoslam.rasterizer import RasterSettings
+    from cokoslam.rasterizer._backend import native_module
+    from cokoslam.rasterizer._cpu import _native_params
+    from cokoslam.rasterizer.camera import Camera
+    from cokoslam.server.refine import frustum_subset, half_resolution
+
+    nm = native_module()
+    means, max_scale = g["means"].astype(np.float64), np.exp(g["log_scales"].astype(np.float64)).max(1)
+    rows = []
+    for tile in tile_sizes:
+        settings = RasterSettings(tile_size=tile)
+        for half in (False, True):
+            acc: dict[str, list[float]] = {}
+            for v in views[::10]:
+                sub = frustum_subset(means, max_scale, v, frustum_margin).numpy()
+                v = half_resolution(v) if half else v
+                K, n = v.intrinsics, len(sub)
+                m, q = torch.from_numpy(g["means"][sub]), torch.from_numpy(g["quats"][sub])
+                sc = torch.from_numpy(np.exp(g["log_scales"][sub]))
+                o = torch.sigmoid(torch.from_numpy(g["opacity_logits"][sub])).contiguous()
+                c = torch.rand(n, 3)
+                cam, params = _native_params(Camera(v.viewmat, K.fx, K.fy, K.cx, K.cy, K.width, K.height), settings)
+                h, w = K.height, K.width
+                best: dict[str, float] = {}
+                for _ in range(3):
+                    m2, con, dep, rad = torch.empty(n, 2), torch.empty(n, 3), torch.empty(n), torch.empty(n, dtype=torch.int32)
+                    out = [torch.empty(h, w, 3), torch.empty(h, w), torch.empty(h, w), torch.empty(h, w), torch.empty(h, w, dtype=torch.int32)]
+                    grads = [torch.empty(n, 2), torch.empty(n, 3), torch.empty(n), torch.empty(n, 3), torch.empty(n)]
+                    geo = [torch.empty(n, 3), torch.empty(n, 4), torch.empty(n, 3)]
+                    t = [time.perf_counter()]
+                    nm._project(m, q, sc, cam, settings.eps2d, m2, con, dep, rad, threads)
+                    t.append(time.perf_counter())
+                    bins = nm._bin_tiles(m2, con, o, dep, rad, params, threads)
+                    t.append(time.perf_counter())
+                    nm._rasterize_fwd(m2, con, o, c, dep, rad, *bins, params, *out, threads)
+                    t.append(time.perf_counter())
+                    nm._rasterize_bwd(m2, con, o, c, dep, rad, *bins, params, out[3], out[4], torch.rand(h, w, 3), torch.rand(h, w),
+                                      torch.zeros(h, w), True, *grads, threads)
+                    t.append(time.perf_counter())
+                    nm._project_bwd(m, q, sc, rad, grads[0], grads[1], grads[4], cam, settings.eps2d, *geo, threads)
+                    t.append(time.perf_counter())
+                    for k, dt in zip(("project", "bin", "composite_fwd", "composite_bwd", "project_bwd"), np.diff(t)):
+                        best[k] = min(best.get(k, np.inf), 1000 * dt)
+                for k, ms in best.items():
+                    acc.setdefault(k, []).append(ms)
+                acc.setdefault("gaussians", []).append(n)
+            rows.append({"tile": tile, "size": f"{K.width}x{K.height}", **{k: float(np.mean(x)) for k, x in acc.items()}})
+    return rows
+
+
 def parse_variant(text: str) -> tuple[str, dict[str, float]]:
     label, _, body = text.partition(":")
     if not body:
@@ -78,6 +135,8 @@ def main() -> int:
     ap.add_argument("--variant", action="append", default=[], help='"LABEL:K=V;K=V" over RefineParams fields (repeatable)')
     ap.add_argument("--seeds", default="0", help="comma-separated view-order seeds, every variant run with each")
     ap.add_argument("--threads", type=int, default=2, help="torch / native threads (the demo's final merge uses every core)")
+    ap.add_argument("--stages", default="", help="comma-separated tile sizes (e.g. 16,8,4): also time the rasterizer's native stages "
+                    "on every 10th view at full and half resolution")
     ap.add_argument("--json", action="store_true", help="print the rows as JSON at the end")
     args = ap.parse_args()
 
@@ -126,6 +185,14 @@ def main() -> int:
 
     print(f"# merge refinement of {args.run}: {len(g['means']):,} Gaussians, {len(views)} keyframe views, "
           f"{len(test_views)} held-out views; {machine(args.threads)}", flush=True)
+    if args.stages:
+        stage_rows = native_stage_ms(g, views, [int(t) for t in args.stages.split(",")], args.threads, p.refine.frustum_margin)
+        print("\n| tile | image | Gaussians in the frustum | project | bin | composite fwd | composite bwd | project bwd [ms] |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in stage_rows:
+            print(f"| {r['tile']} | {r['size']} | {r['gaussians']:,.0f} | {r['project']:.1f} | {r['bin']:.1f} | {r['composite_fwd']:.1f} | "
+                  f"{r['composite_bwd']:.1f} | {r['project_bwd']:.1f} |")
+        print(flush=True)
     rows = []
     for seed in (int(s) for s in args.seeds.split(",")):
         for label, kv in variants:
@@ -145,6 +212,8 @@ def main() -> int:
             print(f"  {label} seed {seed}: {row['steps']} steps, {seconds:.1f} s, keyframes {row['keyframe_psnr']:.2f} dB, "
                   f"held out {'-' if held is None else format(held['psnr'], '.2f')} dB", flush=True)
 
+    if not rows:
+        return 0
     base = {r["seed"]: r for r in rows if r["variant"] == "shipped"}
     print("\n| variant | seed | steps | refine [s] | ms / step | vs shipped | keyframe PSNR [dB] | keyframe depth L1 [cm] | held-out PSNR [dB] |")
     print("|---|---|---|---|---|---|---|---|---|")
