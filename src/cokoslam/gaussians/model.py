@@ -36,6 +36,13 @@ class LearningRates:
     f_dc: float
 
 
+def fused_adam(groups: list[dict], device: torch.device) -> torch.optim.Adam:
+    """Adam (eps 1e-15) over parameter groups on `device`: torch's fused kernel on CPU and CUDA, one
+    call over all tensors per step instead of the per-tensor loop (the same update up to float
+    rounding), the default implementation elsewhere."""
+    return torch.optim.Adam(groups, eps=1e-15, fused=True if torch.device(device).type in ("cpu", "cuda") else None)
+
+
 class GaussianModel:
     """A set of Gaussians with optional Adam state that add/remove keep aligned row by row."""
 
@@ -103,8 +110,7 @@ class GaussianModel:
         benchmarks/bm_mapping_step.py).
         """
         groups = [{"params": [self.params[n]], "lr": getattr(lr, n), "name": n} for n in PARAM_NAMES]
-        fused = True if self.device.type in ("cpu", "cuda") else None
-        self.optimizer = torch.optim.Adam(groups, eps=1e-15, fused=fused)
+        self.optimizer = fused_adam(groups, self.device)
         return self.optimizer
 
     def set_requires_grad(self, flag: bool) -> None:

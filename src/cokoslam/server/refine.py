@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cokoslam.gaussians.model import PARAM_NAMES, rgb_to_sh, sh_to_rgb
+from cokoslam.gaussians.model import PARAM_NAMES, fused_adam, rgb_to_sh, sh_to_rgb
 from cokoslam.geometry.projection import project
 from cokoslam.geometry.se3 import invert, transform_points
 from cokoslam.rasterizer import RasterSettings
@@ -334,11 +334,10 @@ def refine(
             groups.append({"params": [p["log_scales"]], "lr": params.lr_scales})
         for g in groups:
             g["params"][0].requires_grad_(True)
-        # torch's fused Adam (one kernel over all tensors per step) on CPU and CUDA, as the mapper's.
-        opt = torch.optim.Adam(groups, eps=1e-15, fused=True if p["means"].device.type in ("cpu", "cuda") else None)
+        opt = fused_adam(groups, p["means"].device)
         bar = tqdm(range(iterations), desc="refine", unit="it", disable=not progress, dynamic_ncols=True)
-        # Coarse to fine: the first steps at half resolution fit what the submaps disagree on at a
-        # quarter of the rasterizer's per-pixel cost; the full-resolution steps after them the detail.
+        # Coarse to fine (off by default): the first steps at half resolution, the rest at full. On the
+        # demo's map a half-size step still cost ~80 % of a full one (BENCHMARKS.md, bm_refine.py).
         coarse_steps = round(params.coarse_fraction * iterations)
         coarse = [half_resolution(v) for v in views] if coarse_steps > 0 else []
         order: list[int] = []
