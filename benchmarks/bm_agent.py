@@ -11,6 +11,7 @@ are limited to one thread (`--threads` to change). Prints a table and the machin
 Usage:
     .venv/bin/python benchmarks/bm_agent.py                 # 120 frames of agent 0
     .venv/bin/python benchmarks/bm_agent.py --frames 300 --json
+    .venv/bin/python benchmarks/bm_agent.py --variants avx2,new      # AVX2 vs the best kernels (AVX-512 here)
     .venv/bin/python benchmarks/bm_agent.py --variants new  # only the current default
     .venv/bin/python benchmarks/bm_agent.py --variants overlap,new  # mapping thread vs sequential
     .venv/bin/python benchmarks/bm_agent.py --variants new --variant "finalize 200:compaction.finalize_iterations=200"
@@ -51,6 +52,8 @@ VARIANTS = {
     # The descriptor's matrix products in float32 and in bfloat16 (keyframing.descriptor_precision).
     "fp32": ("CPU default, float32 descriptor", ["keyframing.descriptor_precision=float32"]),
     "bf16": ("CPU default, bfloat16 descriptor", ["keyframing.descriptor_precision=bfloat16"]),
+    # `simd=LEVEL` is not a config key: it caps the compositing kernels' instruction set.
+    "avx2": ("CPU default, AVX2 compositing kernels", ["simd=avx2"]),
     # A keyframe seeds its edge pixels and a quarter of its other unexplained pixels (mapping.keyframe_seed_fraction).
     "sparse": ("CPU default, keyframe seeds: edges + a quarter of the rest", ["mapping.keyframe_seed_fraction=0.25"]),
 }
@@ -85,8 +88,15 @@ def main() -> int:
     for spec in args.variant:
         label, _, sets = spec.partition(":")
         variants.append((label, [x for x in sets.split(";") if x]))
+    from cokoslam.rasterizer._backend import native_module
+
+    native = native_module()
+    best_simd = native._simd_variant()
     rows = []
     for name, overrides in variants:
+        simd = [x.partition("=")[2] for x in overrides if x.startswith("simd=")]
+        overrides = [x for x in overrides if not x.startswith("simd=")]
+        native._set_simd_level(simd[-1] if simd else best_simd)
         cfg = load_config("synthetic", [f"dataset.path={args.scene}", f"dataset.frame_limit={args.frames}", f"raster.num_threads={args.threads}",
                                         *overrides, *args.set])
         ds = load_dataset(cfg.dataset.kind, args.scene, resize=cfg.dataset.resize, stride=cfg.dataset.stride, frame_limit=args.frames)
@@ -99,7 +109,7 @@ def main() -> int:
                                                render_config(cfg)).to_dict()
         stages = {k: v["seconds"] / result.frames for k, v in agent.timer.as_dict().items()}
         w, h = seq.intrinsics.width, seq.intrinsics.height
-        rows.append({"variant": name, "mapping_size": f"{w}x{h}", "stride": cfg.dataset.stride, "frames": result.frames,
+        rows.append({"variant": name, "simd": native._simd_variant(), "mapping_size": f"{w}x{h}", "stride": cfg.dataset.stride, "frames": result.frames,
                      "keyframes": result.keyframes, "submaps": result.submaps, "gaussians_sent": result.gaussians_sent,
                      "seconds": round(result.seconds, 2), "fps": round(result.frames / result.seconds, 3),
                      "ate_cm": trajectory_ate_cm(agent.poses, seq), "keyframe_psnr": render.get("psnr"),
@@ -111,13 +121,13 @@ def main() -> int:
     print(f"machine: {machine(args.threads)}")
     print(f"agent {args.agent} of {args.scene}, {args.frames} frames\n")
     stages = sorted({s for r in rows for s in r["s_per_frame"]})
-    print("| variant | mapped at | frames | keyframes | Gaussians sent | frames/s | ATE [cm] | keyframe PSNR [dB] | held-out PSNR [dB] (views) | held-out, covered pixels [dB] | covered | "
+    print("| variant | kernels | mapped at | frames | keyframes | Gaussians sent | frames/s | ATE [cm] | keyframe PSNR [dB] | held-out PSNR [dB] (views) | held-out, covered pixels [dB] | covered | "
           + " | ".join(f"{s} [s/frame]" for s in stages) + " |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(stages))
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|" + "---|" * len(stages))
     for r in rows:
         held = "- | - | -" if r["held_out_psnr"] is None else (
             f"{r['held_out_psnr']:.2f} ({r['held_out_views']}) | {r['held_out_covered_psnr']:.2f} | {100 * r['held_out_coverage']:.1f} %")
-        print(f"| {r['variant']} | {r['mapping_size']} | {r['frames']} | {r['keyframes']} | {r['gaussians_sent']:,} | {r['fps']:.2f} | "
+        print(f"| {r['variant']} | {r['simd']} | {r['mapping_size']} | {r['frames']} | {r['keyframes']} | {r['gaussians_sent']:,} | {r['fps']:.2f} | "
               f"{r['ate_cm']:.2f} | {r['keyframe_psnr']:.2f} | {held} | " + " | ".join(f"{r['s_per_frame'].get(s, 0):.3f}" for s in stages) + " |")
     if len(rows) > 1:
         base = rows[-1]

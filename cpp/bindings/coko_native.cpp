@@ -4,6 +4,7 @@
 // C++ against misuse of the private API; user input is checked in Python (rasterizer/_checks.py).
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
+#include <nanobind/stl/string.h>
 
 #include <omp.h>
 
@@ -325,6 +326,9 @@ void def_mapping_loss(nb::module_& m) {
 }  // namespace
 // ----- end of the mapping loss block ------------------------------------------------------------
 
+// Names of cr::SimdLevel values, in order.
+constexpr const char* kSimdNames[] = {"generic", "avx2", "avx512"};
+
 NB_MODULE(_native, m) {
   m.doc() = "Coko-SLAM native CPU kernels (private; use cokoslam.rasterizer)";
   m.def("_max_threads", []() { return omp_get_max_threads(); });
@@ -336,8 +340,17 @@ NB_MODULE(_native, m) {
   m.def("_make_composite_params", &make_composite_params, nb::arg("width"), nb::arg("height"), nb::arg("tile_size"),
         nb::arg("alpha_min"), nb::arg("alpha_max"), nb::arg("transmittance_min"), nb::arg("bg_r"), nb::arg("bg_g"),
         nb::arg("bg_b"));
-  m.def("_simd_variant", []() { return cr::use_avx2() ? "avx2" : "generic"; });
-  m.def("_set_simd_enabled", &cr::set_simd_enabled, nb::arg("enabled"));
+  // The compositing kernels' variant in use, and a cap on it ("generic", "avx2" or "avx512"; the
+  // CPU's own limit still applies).
+  m.def("_simd_variant", []() { return kSimdNames[int(cr::simd_level())]; });
+  m.def(
+      "_set_simd_level",
+      [](const std::string& name) {
+        for (int i = 0; i < 3; ++i)
+          if (name == kSimdNames[i]) return cr::set_simd_level(cr::SimdLevel(i));
+        throw nb::value_error(("unknown SIMD level '" + name + "' (generic, avx2 or avx512)").c_str());
+      },
+      nb::arg("name"));
 
   def_typed<float>(m);
   def_typed<double>(m);

@@ -119,14 +119,17 @@ Grads<S> backward(const Scene<S>& s, const Bins& b, const Image<S>& im, const st
   return g;
 }
 
-// Runs the body with the portable build of the kernels, then with the AVX2 build (if the CPU has
-// it), and restores the default.
+// Runs the body with the portable build of the kernels, then with the AVX2 and the AVX-512 builds
+// (those the CPU has), and restores the default.
 template <typename F>
 void for_each_simd_variant(F&& body) {
-  coko::raster::set_simd_enabled(false);
-  body("generic");
-  coko::raster::set_simd_enabled(true);
-  if (coko::raster::use_avx2()) body("avx2");
+  using coko::raster::SimdLevel;
+  const char* names[] = {"generic", "avx2", "avx512"};
+  for (SimdLevel level : {SimdLevel::generic, SimdLevel::avx2, SimdLevel::avx512}) {
+    coko::raster::set_simd_level(level);
+    if (coko::raster::simd_level() == level) body(names[int(level)]);
+  }
+  coko::raster::set_simd_level(SimdLevel::avx512);
 }
 
 }  // namespace coko_test

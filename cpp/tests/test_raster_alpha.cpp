@@ -131,7 +131,7 @@ TEST(RasterAlpha, ForwardTransmittanceIsTheProductOfTheSharedAlphas) {
   for (const SceneSpec& spec : kScenes) {
     const std::string name = "seed " + std::to_string(spec.seed);
     coko_test::for_each_simd_variant([&](const char* variant) {
-      expect_forward_replays<float>(spec, name + " float " + variant, std::string(variant) == "avx2");
+      expect_forward_replays<float>(spec, name + " float " + variant, std::string(variant) != "generic");
     });
     expect_forward_replays<double>(spec, name + " double");
   }
@@ -142,7 +142,7 @@ TEST(RasterAlpha, BackwardCountsExactlyTheForwardsContributors) {
     const std::string name = "seed " + std::to_string(spec.seed);
     coko_test::for_each_simd_variant([&](const char* variant) {
       expect_backward_counts_forward_contributors<float>(spec, 1e-4, name + " float " + variant,
-                                                         std::string(variant) == "avx2");
+                                                         std::string(variant) != "generic");
     });
     expect_backward_counts_forward_contributors<double>(spec, 1e-11, name + " double");
   }

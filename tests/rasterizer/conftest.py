@@ -101,9 +101,22 @@ def native():  # noqa: ANN201
     return native_module()
 
 
+@pytest.fixture(params=["avx2", "avx512"])
+def vector_kernels(request, native):  # noqa: ANN001, ANN201
+    """Runs a test with the AVX2 or the AVX-512 compositing kernels (skipped where the CPU lacks
+    them), then restores the default (the best the CPU has)."""
+    native._set_simd_level(request.param)
+    try:
+        if native._simd_variant() != request.param:
+            pytest.skip(f"this CPU has no {request.param} kernels")
+        yield request.param
+    finally:
+        native._set_simd_level("avx512")
+
+
 @pytest.fixture
 def portable_kernels(native):  # noqa: ANN001, ANN201
-    """Runs a test with the portable (non-AVX2) compositing kernels, then restores the default."""
-    native._set_simd_enabled(False)
+    """Runs a test with the portable (SSE2) compositing kernels, then restores the default."""
+    native._set_simd_level("generic")
     yield native
-    native._set_simd_enabled(True)
+    native._set_simd_level("avx512")

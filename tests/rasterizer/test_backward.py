@@ -59,12 +59,39 @@ def test_cpu_float32_gradients_are_close_to_float64(make_scene) -> None:  # noqa
 
 
 def test_portable_kernels_gradients(make_scene, portable_kernels) -> None:  # noqa: ANN001
-    """The non-AVX2 build (4-pixel chunks) against autograd, both in float32."""
+    """The portable build (rows of 4 pixels) against autograd, both in float32."""
     scene = make_scene(300, 64, 48, seed=5)
     portable = _grads(scene, "cpu", 5)
     ref = _grads(scene, "torch", 5)
     for name, a, b in zip(NAMES, portable, ref):
         assert _rel_err(a, b) < 2e-4, name
+
+
+def test_vector_kernels_gradients(make_scene, vector_kernels) -> None:  # noqa: ANN001
+    """The AVX2 and AVX-512 builds against autograd, both in float32."""
+    scene = make_scene(300, 37, 29, seed=5)
+    for name, a, b in zip(NAMES, _grads(scene, "cpu", 5), _grads(scene, "torch", 5)):
+        assert _rel_err(a, b) < 2e-4, name
+
+
+def test_avx512_gradients_are_the_avx2_gradients_up_to_summation_order(make_scene, native) -> None:  # noqa: ANN001
+    """Each pixel's terms are the same; only the order of the per-lane sums differs (4x4 chunks, not 4x2)."""
+    native._set_simd_level("avx512")
+    if native._simd_variant() != "avx512":
+        pytest.skip("this CPU has no avx512 kernels")
+    scene = make_scene(3000, 90, 70, seed=3)
+    wide = _grads(scene, "cpu", 3)
+    native._set_simd_level("avx2")
+    try:
+        narrow = _grads(scene, "cpu", 3)
+    finally:
+        native._set_simd_level("avx512")
+    errors = {name: _rel_err(a, b) for name, a, b in zip(NAMES, wide, narrow)}
+    assert all(float(b.abs().max()) > 0 for b in narrow)
+    # Measured (seeds 3-8): opacities and colours up to 2.3e-7; the geometry's sums cancel more,
+    # up to 1.1e-4 (quats, seed 3).
+    assert errors["opacities"] < 5e-7 and errors["colors"] < 5e-7, errors
+    assert max(errors["means"], errors["quats"], errors["scales"]) < 2.5e-4, errors
 
 
 def test_only_needed_gradients_are_computed(make_scene) -> None:  # noqa: ANN001

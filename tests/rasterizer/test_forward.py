@@ -61,6 +61,33 @@ def test_portable_kernels_match_torch(make_scene, render_scene, portable_kernels
     assert max(_max_diffs(cpu, ref).values()) < 1e-5
 
 
+@pytest.mark.parametrize(("width", "height"), [(64, 48), (37, 29)])
+def test_vector_kernels_match_torch(make_scene, render_scene, vector_kernels, width, height) -> None:  # noqa: ANN001
+    """The AVX2 (4x2-pixel chunks) and AVX-512 (4x4) builds, whichever the CPU has; 37x29 pixels
+    leave partial chunks at the right and bottom edges."""
+    scene = make_scene(2000, width, height, seed=7)
+    with torch.no_grad():
+        cpu, ref = render_scene(scene, "cpu"), render_scene(scene, "torch")
+    assert max(_max_diffs(cpu, ref).values()) < 1e-5
+
+
+def test_avx512_image_is_bitwise_the_avx2_image(make_scene, render_scene, native) -> None:  # noqa: ANN001
+    """Both builds compute each pixel with the same operations (fused alike), so the images are equal."""
+    native._set_simd_level("avx512")
+    if native._simd_variant() != "avx512":
+        pytest.skip("this CPU has no avx512 kernels")
+    scene = make_scene(3000, 90, 70, seed=3)
+    with torch.no_grad():
+        wide = render_scene(scene, "cpu")
+        native._set_simd_level("avx2")
+        try:
+            narrow = render_scene(scene, "cpu")
+        finally:
+            native._set_simd_level("avx512")
+    for key in ("rgb", "depth", "alpha"):
+        assert torch.equal(getattr(wide, key), getattr(narrow, key)), key
+
+
 def test_room_scene_matches_torch() -> None:
     """The benchmark's SLAM-like scene (dense, overlapping surfels) at a small size."""
     *gaussians, camera = make_room_scene(3000, 80, 60)
@@ -83,8 +110,9 @@ def test_deep_tiles_match_torch(make_scene, render_scene) -> None:  # noqa: ANN0
     assert max(_max_diffs(cpu, ref).values()) < 1e-5
 
 
-@pytest.mark.parametrize("tile_size", [8, 16, 32])
+@pytest.mark.parametrize("tile_size", [5, 8, 16, 32])
 def test_image_does_not_depend_on_tile_size(make_scene, render_scene, tile_size) -> None:  # noqa: ANN001
+    """Tiles of 5 pixels leave partial chunks (4x2, 4x4 pixels) in every tile."""
     scene = make_scene(500, 64, 48, seed=8)
     with torch.no_grad():
         base = render_scene(scene, "cpu")

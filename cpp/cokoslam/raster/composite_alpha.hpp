@@ -8,7 +8,7 @@
 // The backward pass recomputes the forward's alphas instead of storing them, so both must round
 // every operation identically: they call these functions with the same arguments, in the same
 // scalar type and lane width, and the AVX2 build has no FMA (simd_dispatch.hpp). The functions
-// take L adjacent pixels of one row (lanes.hpp): dx per lane, dy shared. L == 1 is the scalar
+// take L pixels (lanes.hpp): dx per lane, dy per lane or shared. L == 1 is the scalar
 // version (float64 kernels, the Gauss-Newton pass, and tests replaying a kernel pixel by pixel;
 // a float lane gives the same bits as the scalar float version, both round each step as IEEE).
 #pragma once
@@ -43,10 +43,12 @@ struct AlphaRule {
 
   // Alpha of the Gaussian with conic (a, b, c) and opacity o at offsets (dx, dy) from its mean.
   // Fused: the same formula with fused multiply-adds (the AVX2 kernels; simd_dispatch.hpp).
-  template <int L, bool Fused = false>
-  COKO_INLINE PixelAlpha<S, L> eval(S a, S b, S c, S opacity, typename Lanes<S, L>::V dx, S dy) const {
+  // dy is one value for all lanes (D = S) or one per lane (D = V, chunks of several rows); a lane
+  // gets the same bits either way.
+  template <int L, bool Fused = false, typename D>
+  COKO_INLINE PixelAlpha<S, L> eval(S a, S b, S c, S opacity, typename Lanes<S, L>::V dx, D dy) const {
     using V = typename Lanes<S, L>::V;
-    const S cdy2 = c * dy * dy;  // shared by the lanes of a row
+    const D cdy2 = c * dy * dy;
     const V sigma = mul_add<Fused>(b * dx, V{} + dy, S(0.5) * mul_add<Fused>(a * dx, dx, V{} + cdy2));
     const V gauss = exp_neg_lanes<S, L, Fused>(-sigma);
     const V og = opacity * gauss;

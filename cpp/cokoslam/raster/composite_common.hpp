@@ -122,35 +122,62 @@ struct TileRect {
   }
 };
 
+// A chunk: the L pixels a kernel composites together, a block of W columns by L / W rows of a
+// tile. Lane l is the pixel (l % W, l / W) of the block. Square-ish blocks waste fewer lanes than
+// a run of one row: a footprint a few pixels across meets fewer 4x4 blocks than 16x1 runs, and
+// each block it meets has more of its pixels inside.
+template <int L, int W>
+struct ChunkShape {
+  static_assert(L % W == 0, "a chunk is W columns by L / W rows");
+  static constexpr int kW = W, kH = L / W;
+};
+
+// Per-lane constants of a chunk shape: each lane's column and row in the block, and its bit.
+template <typename S, int L, int W>
+struct ChunkLanes {
+  using I = typename Lanes<S, L>::I;
+  I col, row, bit;
+  ChunkLanes() {
+    const I l = Lanes<S, L>::iota();
+    for (int k = 0; k < L; ++k) col[k] = l[k] % W, row[k] = l[k] / W, bit[k] = int32_t(1u << k);
+  }
+};
+template <typename S, int W>
+struct ChunkLanes<S, 1, W> {
+  int32_t col = 0, row = 0, bit = 1;
+};
+
 // One batch of a tile's entries [first, first + size) (in list order, so front to back): their
-// splats, the columns each covers in every tile row, and for each chunk (a run of `chunk` pixels
-// of a row) the batch entries that overlap it, ascending. Kernels walk a tile batch by batch, so
-// a deep tile whose pixels saturate early never gathers its far entries. Indices inside a batch
+// splats and, for each chunk, the batch entries whose visited pixels (footprint_row_spans) meet
+// it, ascending, each with the chunk's lanes it covers. Kernels walk a tile batch by batch, so a
+// deep tile whose pixels saturate early never gathers its far entries. Indices inside a batch
 // are relative to `first`. Owned per thread; the vectors only grow.
 template <typename S>
 struct TileBatch {
-  static constexpr int kSize = 256;    // entries per batch
+  static constexpr int kSize = 256;    // entries per batch (list items keep the index in 8 bits)
   static constexpr int kPrefetch = 8;  // splats are read in depth order, i.e. at random
   int first = 0, size = 0;
-  int chunks_x = 0;                // chunks per row
+  int chunks_x = 0, chunks_y = 0;  // chunks per tile row and column
   std::vector<Splat<S>> sp;        // [size]
-  std::vector<int32_t> lo, hi;     // [row * kSize + j]: columns of entry j in that row (set where listed)
-  std::vector<int32_t> lists;      // [(row * chunks_x + cx) * kSize + i]: entries overlapping a chunk
-  std::vector<int32_t> list_len;   // [row * chunks_x + cx]
+  // [chunk * kSize + i]: (lanes << 8) | entry, lanes a bit mask (bit l: lane l of the chunk)
+  std::vector<uint32_t> lists;
+  std::vector<int32_t> list_len;   // [chunk]
   std::vector<int> row_lo, row_hi;
 
-  template <int chunk>
+  // Chunks of W x H pixels; footprint spans are computed RowGroup rows at a time (lanes.hpp).
+  template <int W, int H, int RowGroup>
   COKO_INLINE void gather(const int32_t* tile_ids, int tile_count, int batch_first, const Splat<S>* splats,
                           const TileRect& rect) {
+    static_assert(W * H <= 24, "the lane mask must fit next to the 8-bit entry index");
     first = batch_first;
     size = std::min(kSize, tile_count - first);
-    chunks_x = (rect.w + chunk - 1) / chunk;
-    const size_t n_lists = size_t(rect.h) * chunks_x;
+    chunks_x = (rect.w + W - 1) / W;
+    chunks_y = (rect.h + H - 1) / H;
+    const size_t n_lists = size_t(chunks_x) * chunks_y;
     if (sp.size() < size_t(kSize)) sp.resize(kSize);
-    if (lo.size() < size_t(kSize) * rect.h) lo.resize(size_t(kSize) * rect.h), hi.resize(size_t(kSize) * rect.h);
     if (lists.size() < size_t(kSize) * n_lists) lists.resize(size_t(kSize) * n_lists);
     list_len.assign(n_lists, 0);
-    if (row_lo.size() < size_t(rect.h + chunk)) row_lo.resize(rect.h + chunk), row_hi.resize(rect.h + chunk);
+    if (row_lo.size() < size_t(rect.h + RowGroup)) row_lo.resize(rect.h + RowGroup), row_hi.resize(rect.h + RowGroup);
     const int x1 = rect.x0 + rect.w - 1, y1 = rect.y0 + rect.h - 1;
     const int32_t* ids = tile_ids + first;
     for (int j = 0; j < size; ++j) {
@@ -158,26 +185,36 @@ struct TileBatch {
       const Splat<S>& s = sp[j] = splats[ids[j]];
       const int v0 = std::max(int(s.r0), rect.y0), v1 = std::min(int(s.r1), y1);
       if (v0 > v1) continue;
-      footprint_row_spans<S, chunk>(s, v0, v1 - v0 + 1, rect.x0, x1, row_lo.data(), row_hi.data());
-      for (int v = v0; v <= v1; ++v) {
-        const int r = v - rect.y0, l = row_lo[v - v0], h = row_hi[v - v0];
-        lo[size_t(r) * kSize + j] = l;
-        hi[size_t(r) * kSize + j] = h;
-        // Branch-free appends to the lists of the chunks that [l, h] meets.
-        for (int cx = 0; cx < chunks_x; ++cx) {
-          const int x_start = rect.x0 + cx * chunk;
-          const size_t list = size_t(r) * chunks_x + cx;
-          lists[list * kSize + list_len[list]] = j;
-          list_len[list] += int((l <= h) & (l < x_start + chunk) & (h >= x_start));
+      footprint_row_spans<S, RowGroup>(s, v0, v1 - v0 + 1, rect.x0, x1, row_lo.data(), row_hi.data());
+      for (int cy = (v0 - rect.y0) / H; cy <= (v1 - rect.y0) / H; ++cy) {
+        // The block's rows that the footprint reaches, and the columns any of them visits.
+        const int q0 = std::max(v0 - rect.y0 - cy * H, 0), q1 = std::min(v1 - rect.y0 - cy * H, H - 1);
+        int c_lo = x1 + 1, c_hi = rect.x0 - 1;
+        for (int q = q0; q <= q1; ++q) {
+          const int r = rect.y0 + cy * H + q - v0;
+          if (row_lo[r] <= row_hi[r]) c_lo = std::min(c_lo, row_lo[r]), c_hi = std::max(c_hi, row_hi[r]);
+        }
+        if (c_lo > c_hi) continue;
+        for (int cx = (c_lo - rect.x0) / W; cx <= (c_hi - rect.x0) / W; ++cx) {
+          const int x_start = rect.x0 + cx * W;
+          uint32_t lanes = 0;
+          for (int q = q0; q <= q1; ++q) {
+            const int r = rect.y0 + cy * H + q - v0;
+            const int l = std::max(row_lo[r], x_start), h = std::min(row_hi[r], x_start + W - 1);
+            if (l <= h) lanes |= ((2u << (h - l)) - 1) << (l - x_start + q * W);
+          }
+          const size_t list = size_t(cy) * chunks_x + cx;
+          lists[list * kSize + list_len[list]] = (lanes << 8) | uint32_t(j);
+          list_len[list] += int(lanes != 0);
         }
       }
     }
   }
 
-  const int32_t* list(int row, int cx) const { return lists.data() + (size_t(row) * chunks_x + cx) * kSize; }
-  int list_size(int row, int cx) const { return list_len[size_t(row) * chunks_x + cx]; }
-  const int32_t* row_lo_of(int row) const { return lo.data() + size_t(row) * kSize; }
-  const int32_t* row_hi_of(int row) const { return hi.data() + size_t(row) * kSize; }
+  const uint32_t* list(int chunk) const { return lists.data() + size_t(chunk) * kSize; }
+  int list_size(int chunk) const { return list_len[chunk]; }
+  static int entry_of(uint32_t item) { return int(item & 0xff); }
+  static uint32_t lanes_of(uint32_t item) { return item >> 8; }
 };
 
 }  // namespace coko::raster

@@ -11,38 +11,13 @@
 #include <cstring>
 #include <vector>
 
-#include "cokoslam/raster/composite_alpha.hpp"
-#include "cokoslam/raster/lanes.hpp"
+#include "cokoslam/raster/bwd_tile.hpp"
+#include "cokoslam/raster/composite_avx512.hpp"
 #include "cokoslam/raster/simd_dispatch.hpp"
 
 namespace coko::raster {
 
 namespace {
-
-// Gradient slot layout: one entry per (tile, Gaussian) pair.
-enum Slot { kMx, kMy, kCa, kCb, kCc, kOp, kR, kG, kB, kZ, kSlotSize };
-// Slots are padded to 16 values (a cache line of floats): neighbouring tiles, often on different
-// threads, write neighbouring slots of the same Gaussian.
-constexpr int64_t kSlotStride = 16;
-
-// Per-thread scratch of the backward kernel: the current batch, every chunk's state, and the
-// per-lane gradient sums of the batch's entries.
-template <typename S>
-struct BwdScratch {
-  TileBatch<S> batch;
-  std::vector<S> state;          // [chunk][11][L]: T, R_r, R_g, R_b, R_depth, R_alpha, and the 5 output gradients
-  std::vector<int32_t> last;     // [chunk][L]
-  std::vector<int32_t> k_last;   // [chunk]: largest `last` of the chunk
-  std::vector<S> acc;            // [batch entry][kSlotSize][L]
-  std::vector<uint8_t> touched;  // [batch entry]
-};
-constexpr int kBwdState = 11;
-
-// acc[0 .. L) += x y (unaligned: a std::vector gives no vector alignment).
-template <typename S, int L, bool Fused>
-COKO_INLINE void add_product(S* acc, typename Lanes<S, L>::V x, typename Lanes<S, L>::V y) {
-  Lanes<S, L>::store(acc, mul_add<Fused>(x, y, Lanes<S, L>::load(acc)));
-}
 
 // Lanes of the portable variant: one SSE2 register of floats, or scalars for float64.
 template <typename S>
@@ -50,147 +25,13 @@ constexpr int lanes_for() {
   return sizeof(S) == 4 ? kPortableLanes : 1;
 }
 
-// One tile, chunk by chunk and batch by batch (see fwd_tile), back to front: each chunk walks
-// its overlapping entries from the last one counted at any of its pixels. Gradient sums go to
-// per-entry, per-lane accumulators, reduced into the entries' slots after each batch in a fixed
-// order.
-template <typename S, int L, bool GEOM, bool Fused>
-COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
-                          BwdScratch<S>& scratch, const S* final_T, const int32_t* last_in, const S* v_rgb,
-                          const S* v_depth, const S* v_alpha, S* slots) {
-  using LN = Lanes<S, L>;
-  using V = typename LN::V;
-  using I = typename LN::I;
-  const TileRect rect(t, p);
-  const int64_t start = bins.tile_offsets[t];
-  const int count = int(bins.tile_offsets[t + 1] - start);
-  const int chunks_x = (rect.w + L - 1) / L, n_chunks = rect.h * chunks_x;
-  scratch.state.resize(size_t(n_chunks) * kBwdState * L);
-  scratch.last.resize(size_t(n_chunks) * L);
-  scratch.k_last.resize(n_chunks);
-  const S bg[3] = {S(p.background[0]), S(p.background[1]), S(p.background[2])};
-  int tile_last = -1;
-  for (int ch = 0; ch < n_chunks; ++ch) {  // initial state: T_final, R = background (rgb) or 0
-    const int x_start = rect.x0 + (ch % chunks_x) * L;
-    const int n_px = std::min(L, rect.x0 + rect.w - x_start);
-    const int64_t pix0 = int64_t(rect.y0 + ch / chunks_x) * p.width + x_start;
-    S* f = scratch.state.data() + size_t(ch) * kBwdState * L;
-    int32_t* last = scratch.last.data() + size_t(ch) * L;
-    int k_last = -1;
-    for (int l = 0; l < L; ++l) {
-      const bool in = l < n_px;
-      const int64_t pix = pix0 + l;
-      f[l] = in ? final_T[pix] : S(1);
-      for (int c = 0; c < 3; ++c) f[(1 + c) * L + l] = bg[c];
-      f[4 * L + l] = f[5 * L + l] = S(0);
-      for (int c = 0; c < 3; ++c) f[(6 + c) * L + l] = in ? v_rgb[3 * pix + c] : S(0);
-      f[9 * L + l] = in ? v_depth[pix] : S(0);
-      f[10 * L + l] = in ? v_alpha[pix] : S(0);
-      last[l] = in ? last_in[pix] : -1;
-      k_last = std::max(k_last, last[l]);
-    }
-    scratch.k_last[ch] = k_last;
-    tile_last = std::max(tile_last, k_last);
-  }
-  const AlphaRule<S> rule(p);
-  constexpr int kBatch = TileBatch<S>::kSize;
-  TileBatch<S>& batch = scratch.batch;
-  for (int b0 = tile_last < 0 ? -1 : tile_last / kBatch * kBatch; b0 >= 0; b0 -= kBatch) {
-    batch.template gather<L>(bins.tile_gauss + start, count, b0, splats, rect);
-    const size_t acc_size = size_t(batch.size) * kSlotSize * L;
-    if (scratch.acc.size() < acc_size) scratch.acc.resize(acc_size);
-    std::fill_n(scratch.acc.begin(), acc_size, S(0));
-    scratch.touched.assign(batch.size, 0);
-    for (int row = 0; row < rect.h; ++row) {
-      const int v = rect.y0 + row;
-      const int32_t* lo = batch.row_lo_of(row);
-      const int32_t* hi = batch.row_hi_of(row);
-      for (int cx = 0; cx < chunks_x; ++cx) {
-        const int ch = row * chunks_x + cx;
-        const int32_t* entries = batch.list(row, cx);
-        int j = batch.list_size(row, cx) - 1;
-        while (j >= 0 && b0 + entries[j] > scratch.k_last[ch]) --j;  // after every pixel's last one
-        if (j < 0) continue;
-        S* f = scratch.state.data() + size_t(ch) * kBwdState * L;
-        V T = LN::load(f);
-        // Normalised remainders R_f of rgb, depth, alpha behind the current entry (see the header).
-        V Rr = LN::load(f + L), Rg = LN::load(f + 2 * L), Rb = LN::load(f + 3 * L);
-        V Rd = LN::load(f + 4 * L), Ra = LN::load(f + 5 * L);
-        const V gr = LN::load(f + 6 * L), gg = LN::load(f + 7 * L), gb = LN::load(f + 8 * L);
-        const V gd = LN::load(f + 9 * L), ga = LN::load(f + 10 * L);
-        const I last = LN::load(scratch.last.data() + size_t(ch) * L);
-        const I u = LN::iota() + (rect.x0 + cx * L);
-        const V px = LN::to_float(u);
-        for (; j >= 0; --j) {
-          const int kb = entries[j];
-          const Splat<S>& e = batch.sp[kb];
-          // The same call as in fwd_tile: the alphas (and every skip decision) match bit for bit.
-          const S dy = S(v) - e.my;
-          const V dx = px - e.mx;
-          const PixelAlpha<S, L> pa = rule.template eval<L, Fused>(e.a, e.b, e.c, e.op, dx, dy);
-          const V gauss = pa.gauss, og = pa.og, alpha = pa.alpha;
-          const auto use = (u >= lo[kb]) & (u <= hi[kb]) & (last >= b0 + kb) & rule.counts(alpha);
-          // Lanes that do not use this entry get alpha 0: every update below is then exactly a
-          // no-op for them (x * 1, 0 * c + 1 * R).
-          const V au = select(use, alpha, V{});
-          const V one_minus = S(1) - au;
-          // T_k from T_{k+1}. The reciprocal does not depend on T, so only a multiply stays on the
-          // loop-carried chain (a division there would bound the loop by its latency).
-          const V tk = T * (S(1) / one_minus);
-          const V w = au * tk;
-          V dot = mul_add<Fused>(gg, e.cg - Rg, gr * (e.cr - Rr));
-          dot = mul_add<Fused>(gb, e.cb - Rb, dot);
-          dot = mul_add<Fused>(gd, e.z - Rd, dot);
-          const V v_a = tk * mul_add<Fused>(ga, S(1) - Ra, dot);
-          T = tk;
-          Rr = mul_add<Fused>(au, V{} + e.cr, one_minus * Rr);
-          Rg = mul_add<Fused>(au, V{} + e.cg, one_minus * Rg);
-          Rb = mul_add<Fused>(au, V{} + e.cb, one_minus * Rb);
-          Rd = mul_add<Fused>(au, V{} + e.z, one_minus * Rd);
-          Ra = mul_add<Fused>(one_minus, Ra, au);
-          // alpha = o exp(-sigma) below the cap; the cap blocks the gradient (as torch.clamp does).
-          const V v_a_live = select(use & (og <= rule.alpha_max), v_a, V{});
-          S* acc = scratch.acc.data() + size_t(kb) * kSlotSize * L;
-          add_product<S, L, Fused>(acc + kR * L, w, gr);
-          add_product<S, L, Fused>(acc + kG * L, w, gg);
-          add_product<S, L, Fused>(acc + kB * L, w, gb);
-          add_product<S, L, Fused>(acc + kZ * L, w, gd);
-          add_product<S, L, Fused>(acc + kOp * L, v_a_live, gauss);
-          if constexpr (GEOM) {
-            const V v_sigma = -v_a_live * og;
-            add_product<S, L, Fused>(acc + kCa * L, v_sigma, S(0.5) * dx * dx);
-            add_product<S, L, Fused>(acc + kCb * L, v_sigma, dx * dy);
-            add_product<S, L, Fused>(acc + kCc * L, v_sigma, V{} + S(0.5) * dy * dy);
-            add_product<S, L, Fused>(acc + kMx * L, -v_sigma, mul_add<Fused>(V{} + e.b, V{} + dy, e.a * dx));
-            add_product<S, L, Fused>(acc + kMy * L, -v_sigma, mul_add<Fused>(V{} + e.c, V{} + dy, e.b * dx));
-          }
-          scratch.touched[kb] = 1;
-        }
-        LN::store(f, T);
-        LN::store(f + L, Rr), LN::store(f + 2 * L, Rg), LN::store(f + 3 * L, Rb);
-        LN::store(f + 4 * L, Rd), LN::store(f + 5 * L, Ra);
-      }
-    }
-    // Per-lane sums -> the batch entries' slots, lanes in a fixed order.
-    for (int kb = 0; kb < batch.size; ++kb) {
-      if (!scratch.touched[kb]) continue;  // its slot stays 0
-      const S* acc = scratch.acc.data() + size_t(kb) * kSlotSize * L;
-      S* slot = slots + int64_t(bins.tile_slot[start + b0 + kb]) * kSlotStride;
-      for (int q = 0; q < kSlotSize; ++q) {
-        S sum = S(0);
-        for (int l = 0; l < L; ++l) sum += acc[q * L + l];
-        slot[q] = sum;
-      }
-    }
-  }
-}
-
 template <bool GEOM>
 COKO_TARGET_AVX2_FMA void bwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
                                          const CompositeParams& p, BwdScratch<float>& scratch, const float* final_T,
                                          const int32_t* last, const float* v_rgb, const float* v_depth,
                                          const float* v_alpha, float* slots) {
-  bwd_tile<float, kLanes, GEOM, true>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
+  bwd_tile<float, kLanes, kAvx2ChunkWidth, GEOM, true>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth,
+                                                       v_alpha, slots);
 }
 
 // Portable variant: vectors of kLanes floats (SSE2 pairs), or scalars for float64.
@@ -198,7 +39,7 @@ template <typename S, bool GEOM>
 void bwd_tile_generic(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
                       BwdScratch<S>& scratch, const S* final_T, const int32_t* last,
                       const S* v_rgb, const S* v_depth, const S* v_alpha, S* slots) {
-  bwd_tile<S, lanes_for<S>(), GEOM, false>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
+  bwd_tile<S, lanes_for<S>(), lanes_for<S>(), GEOM, false>(t, bins, splats, p, scratch, final_T, last, v_rgb, v_depth, v_alpha, slots);
 }
 
 }  // namespace
@@ -216,7 +57,11 @@ void rasterize_backward(const S* means2d, const S* conics, const S* opacities, c
 
   auto tile_fn = need_geometry ? &bwd_tile_generic<S, true> : &bwd_tile_generic<S, false>;
   if constexpr (sizeof(S) == 4) {
-    if (use_avx2()) tile_fn = need_geometry ? &bwd_tile_avx2<true> : &bwd_tile_avx2<false>;
+    const SimdLevel level = simd_level();
+    if (level >= SimdLevel::avx2) tile_fn = need_geometry ? &bwd_tile_avx2<true> : &bwd_tile_avx2<false>;
+#if COKO_HAVE_AVX512_VARIANT
+    if (level == SimdLevel::avx512) tile_fn = need_geometry ? &bwd_tile_avx512<true> : &bwd_tile_avx512<false>;
+#endif
   }
   const int64_t n_tiles = int64_t(tiles_x(p)) * tiles_y(p);
 #pragma omp parallel num_threads(threads_for(bins.n_isect, 2048, num_threads))

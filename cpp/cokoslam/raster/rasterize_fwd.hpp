@@ -4,9 +4,9 @@
 //   T_next = T (1 - alpha); if T_next <= transmittance_min the pixel stops (g is not counted);
 //   else w = alpha T adds w * color, w * depth and w to rgb, depth, alpha, and T = T_next.
 // rgb finally gets T * background.
-// Each tile runs as chunks of 8 pixels of a row (4 in the portable build) whose state stays in
-// vector registers; a chunk walks only the tile entries whose footprint meets it and stops when
-// all its pixels are done.
+// Each tile runs as chunks of pixels whose state stays in vector registers: blocks of 4x2 pixels
+// (AVX2) or 4x4 (AVX-512), rows of 4 in the portable build (simd_dispatch.hpp); a chunk walks
+// only the tile entries whose footprint meets it and stops when all its pixels are done.
 #pragma once
 #include <cstdint>
 

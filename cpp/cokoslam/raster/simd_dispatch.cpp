@@ -1,24 +1,36 @@
 #include "cokoslam/raster/simd_dispatch.hpp"
 
+#include <algorithm>
 #include <atomic>
 
 namespace coko::raster {
 
 namespace {
-std::atomic<bool> g_simd_enabled{true};
+std::atomic<int> g_simd_cap{int(SimdLevel::avx512)};
 
-bool cpu_has_avx2() {
+SimdLevel cpu_simd_level() {
 #if COKO_HAVE_AVX2_VARIANT
-  static const bool has = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-  return has;
+  static const SimdLevel level = [] {
+    if (!(__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))) return SimdLevel::generic;
+#if COKO_HAVE_AVX512_VARIANT
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+        __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512bw"))
+      return SimdLevel::avx512;
+#endif
+    return SimdLevel::avx2;
+  }();
+  return level;
 #else
-  return false;
+  return SimdLevel::generic;
 #endif
 }
 }  // namespace
 
-bool use_avx2() { return g_simd_enabled.load(std::memory_order_relaxed) && cpu_has_avx2(); }
 
-void set_simd_enabled(bool enabled) { g_simd_enabled.store(enabled, std::memory_order_relaxed); }
+SimdLevel simd_level() {
+  return SimdLevel(std::min(int(cpu_simd_level()), g_simd_cap.load(std::memory_order_relaxed)));
+}
+
+void set_simd_level(SimdLevel cap) { g_simd_cap.store(int(cap), std::memory_order_relaxed); }
 
 }  // namespace coko::raster

@@ -6,6 +6,7 @@ import functools
 import importlib
 import importlib.util
 import logging
+import os
 from types import ModuleType
 
 import torch
@@ -22,12 +23,21 @@ DEVICES = ("auto", "cpu", "cuda")
 def native_module() -> ModuleType:
     """The compiled CPU kernels. Raises BackendUnavailable when the extension was not built."""
     try:
-        return importlib.import_module("cokoslam.rasterizer._native")
+        module = importlib.import_module("cokoslam.rasterizer._native")
     except ImportError as exc:  # pragma: no cover - depends on the build
         raise BackendUnavailable(
             f"the native CPU kernels are not built ({exc}); reinstall with `pip install .` "
             "or run `make test`, which builds them"
         ) from exc
+    # COKO_SIMD caps the compositing kernels' instruction set (generic, avx2 or avx512; default:
+    # the best this CPU has), to compare variants or to rule one out.
+    level = os.environ.get("COKO_SIMD")
+    if level:
+        try:
+            module._set_simd_level(level)
+        except ValueError as exc:
+            raise ValueError(f"COKO_SIMD={level!r}: {exc}") from None
+    return module
 
 
 def _gsplat_usable() -> bool:
