@@ -167,12 +167,13 @@ def main() -> int:
     if not cases:
         raise SystemExit("error: no cases (--no-room needs --run)")
     rows = []
-    for threads in (int(x) for x in args.threads.split(",")):
+    thread_counts = [int(x) for x in args.threads.split(",")]
+    for threads in thread_counts:
         rows += measure(cases, levels, threads, args.repeats)
     if args.json:
-        print(json.dumps({"machine": machine(0), "rows": rows}, indent=2))
+        print(json.dumps({"machine": machine(max(thread_counts)), "rows": rows}, indent=2))
         return 0
-    print(f"machine: {machine(0)}\n")
+    print(f"machine: {machine(max(thread_counts))}\n")
     print(format_rows(rows))
     return 0
 

@@ -110,9 +110,10 @@ def test_deep_tiles_match_torch(make_scene, render_scene) -> None:  # noqa: ANN0
     assert max(_max_diffs(cpu, ref).values()) < 1e-5
 
 
-@pytest.mark.parametrize("tile_size", [5, 8, 16, 32])
+@pytest.mark.parametrize("tile_size", [5, 8, 16, 32, 48])
 def test_image_does_not_depend_on_tile_size(make_scene, render_scene, tile_size) -> None:  # noqa: ANN001
-    """Tiles of 5 pixels leave partial chunks (4x2, 4x4 pixels) in every tile."""
+    """Tiles of 5 pixels leave partial chunks (4x2, 4x4 pixels) in every tile; tiles of 48 pixels
+    are gathered in two column windows."""
     scene = make_scene(500, 64, 48, seed=8)
     with torch.no_grad():
         base = render_scene(scene, "cpu")

@@ -85,7 +85,7 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   constexpr int kBatch = TileBatch<S>::kSize;
   TileBatch<S>& batch = scratch.batch;
   for (int b0 = tile_last < 0 ? -1 : tile_last / kBatch * kBatch; b0 >= 0; b0 -= kBatch) {
-    batch.template gather<W, H, L>(bins.tile_gauss + start, count, b0, splats, rect);
+    batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + start, count, b0, splats, rect);
     const size_t acc_size = size_t(batch.size) * kSlotSize * L;
     if (scratch.acc.size() < acc_size) scratch.acc.resize(acc_size);
     std::fill_n(scratch.acc.begin(), acc_size, S(0));

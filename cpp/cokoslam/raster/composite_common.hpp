@@ -147,6 +147,12 @@ struct ChunkLanes<S, 1, W> {
   int32_t col = 0, row = 0, bit = 1;
 };
 
+// Rows whose footprint spans are computed together by a kernel of L lanes: at most 8, since a
+// Gaussian's footprint meets about 7 rows of a tile on average (with groups of 16 the gather took
+// 1.7x the compositing time of the AVX-512 forward instead of 1.5x, in a scratch timing).
+template <int L>
+constexpr int kSpanRows = L > 8 ? 8 : L;
+
 // One batch of a tile's entries [first, first + size) (in list order, so front to back): their
 // splats and, for each chunk, the batch entries whose visited pixels (footprint_row_spans) meet
 // it, ascending, each with the chunk's lanes it covers. Kernels walk a tile batch by batch, so a
@@ -163,12 +169,15 @@ struct TileBatch {
   std::vector<uint32_t> lists;
   std::vector<int32_t> list_len;   // [chunk]
   std::vector<int> row_lo, row_hi;
+  std::vector<uint32_t> row_bits;  // [tile row]: the current entry's columns in a window
+  static constexpr int kWindow = 32;
 
   // Chunks of W x H pixels; footprint spans are computed RowGroup rows at a time (lanes.hpp).
   template <int W, int H, int RowGroup>
   COKO_INLINE void gather(const int32_t* tile_ids, int tile_count, int batch_first, const Splat<S>* splats,
                           const TileRect& rect) {
     static_assert(W * H <= 24, "the lane mask must fit next to the 8-bit entry index");
+    static_assert(kWindow % W == 0, "chunks must not straddle a column window");
     first = batch_first;
     size = std::min(kSize, tile_count - first);
     chunks_x = (rect.w + W - 1) / W;
@@ -178,6 +187,7 @@ struct TileBatch {
     if (lists.size() < size_t(kSize) * n_lists) lists.resize(size_t(kSize) * n_lists);
     list_len.assign(n_lists, 0);
     if (row_lo.size() < size_t(rect.h + RowGroup)) row_lo.resize(rect.h + RowGroup), row_hi.resize(rect.h + RowGroup);
+    if (row_bits.size() < size_t(rect.h + H)) row_bits.resize(rect.h + H);
     const int x1 = rect.x0 + rect.w - 1, y1 = rect.y0 + rect.h - 1;
     const int32_t* ids = tile_ids + first;
     for (int j = 0; j < size; ++j) {
@@ -186,26 +196,33 @@ struct TileBatch {
       const int v0 = std::max(int(s.r0), rect.y0), v1 = std::min(int(s.r1), y1);
       if (v0 > v1) continue;
       footprint_row_spans<S, RowGroup>(s, v0, v1 - v0 + 1, rect.x0, x1, row_lo.data(), row_hi.data());
-      for (int cy = (v0 - rect.y0) / H; cy <= (v1 - rect.y0) / H; ++cy) {
-        // The block's rows that the footprint reaches, and the columns any of them visits.
-        const int q0 = std::max(v0 - rect.y0 - cy * H, 0), q1 = std::min(v1 - rect.y0 - cy * H, H - 1);
-        int c_lo = x1 + 1, c_hi = rect.x0 - 1;
-        for (int q = q0; q <= q1; ++q) {
-          const int r = rect.y0 + cy * H + q - v0;
-          if (row_lo[r] <= row_hi[r]) c_lo = std::min(c_lo, row_lo[r]), c_hi = std::max(c_hi, row_hi[r]);
+      // Column bit masks of the rows, 32 columns (a window) at a time: bit c of row_bits[r] is
+      // column window_x + c of tile row r. Branch-free; rows outside [v0, v1] stay 0.
+      const int r0 = v0 - rect.y0, r1 = v1 - rect.y0;
+      const int cy0 = r0 / H, cy1 = r1 / H;
+      for (int window_x = rect.x0; window_x <= x1; window_x += kWindow) {
+        std::fill(row_bits.begin() + cy0 * H, row_bits.begin() + (cy1 + 1) * H, 0u);
+        uint32_t any = 0;
+        for (int r = r0; r <= r1; ++r) {
+          const int l = std::max(row_lo[r - r0], window_x), h = std::min(row_hi[r - r0], window_x + kWindow - 1);
+          // (2 << (h - l)) - 1: h - l + 1 ones (for 32 the shift wraps to 0 and the result to ~0).
+          const uint32_t bits = l <= h ? ((2u << (h - l)) - 1u) << (l - window_x) : 0u;
+          row_bits[r] = bits;
+          any |= bits;
         }
-        if (c_lo > c_hi) continue;
-        for (int cx = (c_lo - rect.x0) / W; cx <= (c_hi - rect.x0) / W; ++cx) {
-          const int x_start = rect.x0 + cx * W;
-          uint32_t lanes = 0;
-          for (int q = q0; q <= q1; ++q) {
-            const int r = rect.y0 + cy * H + q - v0;
-            const int l = std::max(row_lo[r], x_start), h = std::min(row_hi[r], x_start + W - 1);
-            if (l <= h) lanes |= ((2u << (h - l)) - 1) << (l - x_start + q * W);
+        if (any == 0) continue;
+        const int cx_first = (window_x - rect.x0) / W;
+        const int cx_lo = cx_first + __builtin_ctz(any) / W, cx_hi = cx_first + (31 - __builtin_clz(any)) / W;
+        for (int cy = cy0; cy <= cy1; ++cy) {
+          const uint32_t* rows = row_bits.data() + cy * H;
+          for (int cx = cx_lo; cx <= cx_hi; ++cx) {
+            const int shift = (cx - cx_first) * W;
+            uint32_t lanes = 0;
+            for (int q = 0; q < H; ++q) lanes |= ((rows[q] >> shift) & ((1u << W) - 1u)) << (q * W);
+            const size_t list = size_t(cy) * chunks_x + cx;
+            lists[list * kSize + list_len[list]] = (lanes << 8) | uint32_t(j);  // branch-free append
+            list_len[list] += int(lanes != 0);
           }
-          const size_t list = size_t(cy) * chunks_x + cx;
-          lists[list * kSize + list_len[list]] = (lanes << 8) | uint32_t(j);
-          list_len[list] += int(lanes != 0);
         }
       }
     }

@@ -55,7 +55,7 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   TileBatch<S>& batch = scratch.batch;
   int alive = n_chunks;
   for (int b0 = 0; b0 < count && alive > 0; b0 += TileBatch<S>::kSize) {
-    batch.template gather<W, H, L>(bins.tile_gauss + start, count, b0, splats, rect);
+    batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + start, count, b0, splats, rect);
     for (int ch = 0; ch < n_chunks; ++ch) {
       const int n = batch.list_size(ch);
       if (scratch.chunk_done[ch] || n == 0) continue;
