@@ -91,12 +91,12 @@ def main() -> int:
     from cokoslam.rasterizer._backend import native_module
 
     native = native_module()
-    best_simd = native._simd_variant()
     rows = []
     for name, overrides in variants:
         simd = [x.partition("=")[2] for x in overrides if x.startswith("simd=")]
         overrides = [x for x in overrides if not x.startswith("simd=")]
-        native._set_simd_level(simd[-1] if simd else best_simd)
+        if simd:
+            native._set_simd_level(simd[-1])
         cfg = load_config("synthetic", [f"dataset.path={args.scene}", f"dataset.frame_limit={args.frames}", f"raster.num_threads={args.threads}",
                                         *overrides, *args.set])
         ds = load_dataset(cfg.dataset.kind, args.scene, resize=cfg.dataset.resize, stride=cfg.dataset.stride, frame_limit=args.frames)
@@ -109,7 +109,10 @@ def main() -> int:
                                                render_config(cfg)).to_dict()
         stages = {k: v["seconds"] / result.frames for k, v in agent.timer.as_dict().items()}
         w, h = seq.intrinsics.width, seq.intrinsics.height
-        rows.append({"variant": name, "simd": native._simd_variant(), "mapping_size": f"{w}x{h}", "stride": cfg.dataset.stride, "frames": result.frames,
+        kernels = native._simd_variant()
+        if simd:
+            native._set_simd_level("avx512")  # back to the best the CPU has
+        rows.append({"variant": name, "simd": kernels, "mapping_size": f"{w}x{h}", "stride": cfg.dataset.stride, "frames": result.frames,
                      "keyframes": result.keyframes, "submaps": result.submaps, "gaussians_sent": result.gaussians_sent,
                      "seconds": round(result.seconds, 2), "fps": round(result.frames / result.seconds, 3),
                      "ate_cm": trajectory_ate_cm(agent.poses, seq), "keyframe_psnr": render.get("psnr"),
