@@ -19,10 +19,11 @@ add_library(cokoslam_core STATIC ${COKO_CORE_SOURCES})
 target_include_directories(cokoslam_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(cokoslam_core PUBLIC OpenMP::OpenMP_CXX)
 # The kernels' floating-point options on the command line, not only in their files' `#pragma GCC
-# optimize`: GCC drops the pragma's options in functions with a target attribute (the AVX2
-# variants), where errno handling then kept every lane's sqrt scalar. no-math-errno and
-# no-trapping-math change no computed value (errno and FP flags are never read); fp-contract=off:
-# multiply-adds fuse only where the source asks (mul_add), alike in every variant.
+# optimize`: GCC 12 does not apply the pragma's no-math-errno to the inlined lane helpers (a small
+# test: with or without a target attribute), so every lane's sqrt was a scalar sqrtss with an errno
+# fallback call; with the flag it is one vsqrtps. no-math-errno and no-trapping-math change no
+# computed value (errno and FP flags are never read); fp-contract=off: multiply-adds fuse only
+# where the source asks (mul_add), alike in every variant.
 target_compile_options(cokoslam_core PRIVATE -O3 -Wall -Wextra)
 if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   target_compile_options(cokoslam_core PRIVATE -fno-math-errno -fno-trapping-math -ffp-contract=off)
