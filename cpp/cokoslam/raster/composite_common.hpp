@@ -59,14 +59,15 @@ void make_splats(const S* means2d, const S* conics, const S* opacities, const S*
   }
 }
 
-// Columns [lo[j], hi[j]] (inclusive, empty when lo > hi) that the kernels visit in row v0 + j,
-// j < n_rows, clipped to [x_min, x_max]: the square's columns intersected with the row's chord
-// of the sigma <= cut ellipse. Forward and backward both call this, so they visit the same pixels.
-// Computes L rows at a time; lo and hi need room for n_rows rounded up to a multiple of L.
-// F is a Footprint<S> or a Splat<S>.
+// Columns [lo[j], hi[j]] (inclusive, empty when lo > hi) that the kernels visit in row
+// v0 + j * row_step, j < n_rows, clipped to [x_min, x_max]: the square's columns intersected with
+// the row's chord of the sigma <= cut ellipse. Forward and backward both call this, so they visit
+// the same pixels (and a row gets the same span in any lane, for any row_step). Computes L rows at
+// a time; lo and hi need room for n_rows rounded up to a multiple of L. F is a Footprint<S> or a
+// Splat<S>.
 template <typename S, int L, typename F>
 COKO_INLINE void footprint_row_spans(const F& fp, int v0, int n_rows, int x_min, int x_max,
-                                           int32_t* __restrict lo, int32_t* __restrict hi) {
+                                           int32_t* __restrict lo, int32_t* __restrict hi, int row_step = 1) {
   using LN = Lanes<S, L>;
   using V = typename LN::V;
   using I = typename LN::I;
@@ -78,7 +79,7 @@ COKO_INLINE void footprint_row_spans(const F& fp, int v0, int n_rows, int x_min,
   const S two_a_cut = S(2) * fp.a * fp.cut;
   const S f_min = S(x_min - 1), f_max = S(x_max + 1);
   for (int j0 = 0; j0 < n_rows; j0 += L) {  // lo / hi have room for a whole last group of L
-    const V dy = LN::to_float(LN::iota() + (v0 + j0)) - fp.my;
+    const V dy = LN::to_float(LN::iota() * row_step + (v0 + j0 * row_step)) - fp.my;
     const V disc = two_a_cut - fp.det_c * dy * dy;
     const V root = sqrt_lanes<S, L>(select(disc > S(0), disc, V{}));
     V flo = fp.mx + (-fp.b * dy - root) / fp.a;

@@ -65,15 +65,21 @@ struct GNTileEntries {
   std::vector<double> jac;   // [count * 18]: ju, jv, jz of the entry (pose_rows)
   std::vector<int32_t> spans, row_list;
   std::vector<Hit> hits;
+  // Rows whose spans footprint_row_spans computes together: one SSE2 vector of floats.
+  static constexpr int kSpanLanes = sizeof(S) == 4 ? 4 : 1;
 };
 
+// Not inlined into the parallel region: there `te` is a thread_local, whose address GCC
+// re-derived with a __tls_get_addr call at every hit (a profile showed it).
 template <typename S>
-void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const S* means_cam, const CompositeParams& p,
+__attribute__((noinline)) void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const S* means_cam, const CompositeParams& p,
              const S* gt_rgb, const S* gt_depth, const PoseGNParams& gn, GNTileEntries<S>& te, double* acc) {
   const TileRect rect(t, p);
   const int64_t start = bins.tile_offsets[t];
   const int count = int(bins.tile_offsets[t + 1] - start);
   const int step = std::max(1, gn.pixel_step);
+  constexpr int kSpanLanes = GNTileEntries<S>::kSpanLanes;
+  constexpr int kMaxRows = 256;  // tile_size <= 256 (RasterSettings), as row_len below
   const int x1 = rect.x0 + rect.w - 1, y1 = rect.y0 + rect.h - 1;
   // Columns each entry covers in each sampled row of the tile (the forward kernel's spans), and per
   // row the entries that cover any of its columns, front to back; the pose rows of every entry
@@ -95,15 +101,17 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const S* m
     const Splat<S>& s = te.sp[j] = splats[id];
     const int v0 = std::max(int(s.r0), rect.y0), v1 = std::min(int(s.r1), y1);
     bool used = false;
-    for (int v = v0; v <= v1; ++v) {
-      if (v % step) continue;
-      int32_t lo, hi;
-      footprint_row_spans<S, 1>(s, v, 1, rect.x0, x1, &lo, &hi);
-      if (lo > hi) continue;
-      const int r = v - rect.y0;
+    // The sampled rows (multiples of step) in [v0, v1], kSpanLanes at a time.
+    const int vs = (v0 + step - 1) / step * step;
+    const int n_rows = v1 >= vs ? (v1 - vs) / step + 1 : 0;
+    int32_t lo[kMaxRows + kSpanLanes], hi[kMaxRows + kSpanLanes];
+    if (n_rows > 0) footprint_row_spans<S, kSpanLanes>(s, vs, n_rows, rect.x0, x1, lo, hi, step);
+    for (int i = 0; i < n_rows; ++i) {
+      if (lo[i] > hi[i]) continue;
+      const int r = vs + i * step - rect.y0;
       const size_t k = size_t(r) * count + row_len[r]++;
       row_list[k] = j;
-      spans[2 * k] = lo, spans[2 * k + 1] = hi;
+      spans[2 * k] = lo[i], spans[2 * k + 1] = hi[i];
       used = true;
     }
     if (used) {
@@ -113,17 +121,18 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const S* m
     }
   }
   const Splat<S>* tile_sp = te.sp.data();
-  std::vector<Hit>& hits = te.hits;
+  if (te.hits.size() < size_t(count)) te.hits.resize(count);  // a pixel hits each entry at most once
+  Hit* const hits = te.hits.data();
   // The shared rule (composite_alpha.hpp) in float64 even for float32 inputs (the sums run over
   // many pixels): for float32 the alphas are the float64 ones of the same splats, equal to the
   // forward's up to float32 rounding, not bit for bit.
   const AlphaRule<double> rule(p);
-  for (int v = rect.y0; v <= y1; ++v) {
-    if (v % step) continue;
+  // The sampled pixels: rows and columns that are multiples of step.
+  const int v_first = (rect.y0 + step - 1) / step * step, u_first = (rect.x0 + step - 1) / step * step;
+  for (int v = v_first; v <= y1; v += step) {
     const int r = v - rect.y0;
-    for (int u = rect.x0; u <= x1; ++u) {
-      if (u % step) continue;
-      hits.clear();
+    for (int u = u_first; u <= x1; u += step) {
+      int n_hits = 0;
       double T = 1.0;
       const size_t base = size_t(r) * count;
       for (int q = 0; q < row_len[r]; ++q) {
@@ -139,10 +148,10 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const S* m
         const double t_next = rule.next_T(T, alpha);
         if (rule.stops(t_next)) break;
         const double ka = capped ? 0.0 : alpha;
-        hits.push_back({id, alpha, T, ka * (double(e.a) * dx + double(e.b) * dy), ka * (double(e.c) * dy + double(e.b) * dx)});
+        hits[n_hits++] = {id, alpha, T, ka * (double(e.a) * dx + double(e.b) * dy), ka * (double(e.c) * dy + double(e.b) * dx)};
         T = t_next;
       }
-      if (hits.empty()) continue;
+      if (n_hits == 0) continue;
       const double A = 1.0 - T;
       const double wa = gn.alpha_power > 0 ? std::pow(A, gn.alpha_power) : 1.0;
       if (!(wa > 0)) continue;
@@ -151,7 +160,7 @@ void gn_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const S* m
       double SC[3] = {T * p.background[0], T * p.background[1], T * p.background[2]}, SD = 0.0;
       double C[3] = {SC[0], SC[1], SC[2]}, D = 0.0;
       double Jc[3][6] = {}, Jd[6] = {};
-      for (auto it = hits.rbegin(); it != hits.rend(); ++it) {
+      for (const Hit* it = hits + n_hits - 1; it >= hits; --it) {
         const Splat<S>& e = tile_sp[it->id];
         const double* J = te.jac.data() + size_t(it->id) * 18;  // ju, jv, jz
         const double inv = 1.0 / (1.0 - it->alpha);
