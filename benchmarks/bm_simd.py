@@ -155,12 +155,11 @@ def main() -> int:
 
     native = native_module()
     levels = [x.strip() for x in args.levels.split(",") if x.strip()]
+    best = native._simd_variant()  # the best this CPU has, unless COKO_SIMD caps it
+    order = ("generic", "avx2", "avx512")
     for level in levels:
-        native._set_simd_level(level)
-        if native._simd_variant() != level:
-            raise SystemExit(f"error: --levels {level}: this CPU (or build) has no {level} kernels "
-                             f"(best: {native._set_simd_level('avx512') or native._simd_variant()})")
-    native._set_simd_level("avx512")
+        if level not in order or order.index(level) > order.index(best):
+            raise SystemExit(f"error: --levels {level}: not one this CPU and build can run (generic up to {best})")
     cases = [] if args.no_room else room_cases()
     if args.run is not None:
         cases += store_cases(args.run)

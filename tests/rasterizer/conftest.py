@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import math
 from typing import NamedTuple
 
@@ -101,22 +103,29 @@ def native():  # noqa: ANN201
     return native_module()
 
 
-@pytest.fixture(params=["avx2", "avx512"])
-def vector_kernels(request, native):  # noqa: ANN001, ANN201
-    """Runs a test with the AVX2 or the AVX-512 compositing kernels (skipped where the CPU lacks
-    them), then restores the default (the best the CPU has)."""
-    native._set_simd_level(request.param)
+@contextlib.contextmanager
+def simd_kernels(level: str):  # noqa: ANN201
+    """Runs the block with the compositing kernels capped at `level` (skips the test where the CPU
+    lacks it), then restores the default: the best the CPU has."""
+    native = native_module()
+    native._set_simd_level(level)
     try:
-        if native._simd_variant() != request.param:
-            pytest.skip(f"this CPU has no {request.param} kernels")
-        yield request.param
+        if native._simd_variant() != level:
+            pytest.skip(f"this CPU has no {level} kernels")
+        yield native
     finally:
         native._set_simd_level("avx512")
 
 
+@pytest.fixture(params=["avx2", "avx512"])
+def vector_kernels(request):  # noqa: ANN001, ANN201
+    """Runs a test with the AVX2 or the AVX-512 compositing kernels, whichever the CPU has."""
+    with simd_kernels(request.param):
+        yield request.param
+
+
 @pytest.fixture
-def portable_kernels(native):  # noqa: ANN001, ANN201
+def portable_kernels():  # noqa: ANN201
     """Runs a test with the portable (SSE2) compositing kernels, then restores the default."""
-    native._set_simd_level("generic")
-    yield native
-    native._set_simd_level("avx512")
+    with simd_kernels("generic") as native:
+        yield native

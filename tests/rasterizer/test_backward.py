@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from cokoslam.rasterizer import RasterSettings, render
+from tests.rasterizer.conftest import simd_kernels
 
 NAMES = ("means", "quats", "scales", "opacities", "colors")
 SETTINGS = RasterSettings(background=(0.3, 0.6, 0.1))
@@ -74,18 +75,13 @@ def test_vector_kernels_gradients(make_scene, vector_kernels) -> None:  # noqa: 
         assert _rel_err(a, b) < 2e-4, name
 
 
-def test_avx512_gradients_are_the_avx2_gradients_up_to_summation_order(make_scene, native) -> None:  # noqa: ANN001
+def test_avx512_gradients_are_the_avx2_gradients_up_to_summation_order(make_scene) -> None:  # noqa: ANN001
     """Each pixel's terms are the same; only the order of the per-lane sums differs (4x4 chunks, not 4x2)."""
-    native._set_simd_level("avx512")
-    if native._simd_variant() != "avx512":
-        pytest.skip("this CPU has no avx512 kernels")
     scene = make_scene(3000, 90, 70, seed=3)
-    wide = _grads(scene, "cpu", 3)
-    native._set_simd_level("avx2")
-    try:
+    with simd_kernels("avx512"):
+        wide = _grads(scene, "cpu", 3)
+    with simd_kernels("avx2"):
         narrow = _grads(scene, "cpu", 3)
-    finally:
-        native._set_simd_level("avx512")
     errors = {name: _rel_err(a, b) for name, a, b in zip(NAMES, wide, narrow)}
     assert all(float(b.abs().max()) > 0 for b in narrow)
     # Measured (seeds 3-8): opacities and colours up to 2.3e-7; the geometry's sums cancel more,

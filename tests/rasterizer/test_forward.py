@@ -9,6 +9,7 @@ import torch
 
 from cokoslam.rasterizer import Camera, RasterSettings, render
 from cokoslam.rasterizer.benchmark import make_room_scene
+from tests.rasterizer.conftest import simd_kernels
 
 CASES = [  # (N, width, height, seed)
     (1, 37, 29, 1),  # seed 1: the single Gaussian is visible
@@ -71,19 +72,14 @@ def test_vector_kernels_match_torch(make_scene, render_scene, vector_kernels, wi
     assert max(_max_diffs(cpu, ref).values()) < 1e-5
 
 
-def test_avx512_image_is_bitwise_the_avx2_image(make_scene, render_scene, native) -> None:  # noqa: ANN001
+def test_avx512_image_is_bitwise_the_avx2_image(make_scene, render_scene) -> None:  # noqa: ANN001
     """Both builds compute each pixel with the same operations (fused alike), so the images are equal."""
-    native._set_simd_level("avx512")
-    if native._simd_variant() != "avx512":
-        pytest.skip("this CPU has no avx512 kernels")
     scene = make_scene(3000, 90, 70, seed=3)
     with torch.no_grad():
-        wide = render_scene(scene, "cpu")
-        native._set_simd_level("avx2")
-        try:
+        with simd_kernels("avx512"):
+            wide = render_scene(scene, "cpu")
+        with simd_kernels("avx2"):
             narrow = render_scene(scene, "cpu")
-        finally:
-            native._set_simd_level("avx512")
     for key in ("rgb", "depth", "alpha"):
         assert torch.equal(getattr(wide, key), getattr(narrow, key)), key
 

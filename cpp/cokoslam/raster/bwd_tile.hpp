@@ -51,17 +51,16 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   using I = typename LN::I;
   constexpr int H = ChunkShape<L, W>::kH;
   const ChunkLanes<S, L, W> lanes;
-  const TileRect rect(t, p);
-  const int64_t start = bins.tile_offsets[t];
-  const int count = int(bins.tile_offsets[t + 1] - start);
-  const int chunks_x = (rect.w + W - 1) / W, n_chunks = chunks_x * ((rect.h + H - 1) / H);
+  const TileChunks<W, H> tile(t, bins, p);
+  const TileRect& rect = tile.rect;
+  const int n_chunks = tile.n_chunks;
   scratch.state.resize(size_t(n_chunks) * kBwdState * L);
   scratch.last.resize(size_t(n_chunks) * L);
   scratch.k_last.resize(n_chunks);
   const S bg[3] = {S(p.background[0]), S(p.background[1]), S(p.background[2])};
   int tile_last = -1;
   for (int ch = 0; ch < n_chunks; ++ch) {  // initial state: T_final, R = background (rgb) or 0
-    const int x_start = (ch % chunks_x) * W, y_start = (ch / chunks_x) * H;  // in the tile
+    const int x_start = tile.x_of(ch), y_start = tile.y_of(ch);  // in the tile
     S* f = scratch.state.data() + size_t(ch) * kBwdState * L;
     int32_t* last = scratch.last.data() + size_t(ch) * L;
     int k_last = -1;
@@ -85,7 +84,7 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   constexpr int kBatch = TileBatch<S>::kSize;
   TileBatch<S>& batch = scratch.batch;
   for (int b0 = tile_last < 0 ? -1 : tile_last / kBatch * kBatch; b0 >= 0; b0 -= kBatch) {
-    batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + start, count, b0, splats, rect);
+    batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + tile.start, tile.count, b0, splats, rect);
     const size_t acc_size = size_t(batch.size) * kSlotSize * L;
     if (scratch.acc.size() < acc_size) scratch.acc.resize(acc_size);
     std::fill_n(scratch.acc.begin(), acc_size, S(0));
@@ -104,8 +103,8 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
       const V gr = LN::load(f + 6 * L), gg = LN::load(f + 7 * L), gb = LN::load(f + 8 * L);
       const V gd = LN::load(f + 9 * L), ga = LN::load(f + 10 * L);
       const I last = LN::load(scratch.last.data() + size_t(ch) * L);
-      const V px = LN::to_float(lanes.col + (rect.x0 + (ch % chunks_x) * W));
-      const V py = LN::to_float(lanes.row + (rect.y0 + (ch / chunks_x) * H));
+      const V px = LN::to_float(lanes.col + (rect.x0 + tile.x_of(ch)));
+      const V py = LN::to_float(lanes.row + (rect.y0 + tile.y_of(ch)));
       for (; j >= 0; --j) {
         const int kb = TileBatch<S>::entry_of(entries[j]);
         const Splat<S>& e = batch.sp[kb];
@@ -159,7 +158,7 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
     for (int kb = 0; kb < batch.size; ++kb) {
       if (!scratch.touched[kb]) continue;  // its slot stays 0
       const S* acc = scratch.acc.data() + size_t(kb) * kSlotSize * L;
-      S* slot = slots + int64_t(bins.tile_slot[start + b0 + kb]) * kSlotStride;
+      S* slot = slots + int64_t(bins.tile_slot[tile.start + b0 + kb]) * kSlotStride;
       for (int q = 0; q < kSlotSize; ++q) {
         S sum = S(0);
         for (int l = 0; l < L; ++l) sum += acc[q * L + l];

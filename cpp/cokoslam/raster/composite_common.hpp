@@ -148,6 +148,20 @@ struct ChunkLanes<S, 1, W> {
   int32_t col = 0, row = 0, bit = 1;
 };
 
+// A tile's entries and its grid of W x H chunks (row-major), as both compositing kernels walk them.
+template <int W, int H>
+struct TileChunks {
+  TileRect rect;
+  int64_t start;  // the tile's first entry in BinsView::tile_gauss
+  int count;      // its entries
+  int chunks_x, n_chunks;
+  TileChunks(int64_t t, const BinsView& bins, const CompositeParams& p)
+      : rect(t, p), start(bins.tile_offsets[t]), count(int(bins.tile_offsets[t + 1] - start)),
+        chunks_x((rect.w + W - 1) / W), n_chunks(chunks_x * ((rect.h + H - 1) / H)) {}
+  int x_of(int ch) const { return (ch % chunks_x) * W; }  // the chunk's first column, in the tile
+  int y_of(int ch) const { return (ch / chunks_x) * H; }  // its first row, in the tile
+};
+
 // Rows whose footprint spans are computed together by a kernel of L lanes: at most 8, since a
 // Gaussian's footprint meets about 7 rows of a tile on average (with groups of 16 the gather took
 // 1.7x the compositing time of the AVX-512 forward instead of 1.5x, in a scratch timing).

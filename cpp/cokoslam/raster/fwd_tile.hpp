@@ -34,10 +34,9 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   using I = typename LN::I;
   constexpr int H = ChunkShape<L, W>::kH;
   const ChunkLanes<S, L, W> lanes;
-  const TileRect rect(t, p);
-  const int64_t start = bins.tile_offsets[t];
-  const int count = int(bins.tile_offsets[t + 1] - start);
-  const int chunks_x = (rect.w + W - 1) / W, n_chunks = chunks_x * ((rect.h + H - 1) / H);
+  const TileChunks<W, H> tile(t, bins, p);
+  const TileRect& rect = tile.rect;
+  const int n_chunks = tile.n_chunks;
   scratch.state.resize(size_t(n_chunks) * 6 * L);
   scratch.state_i.resize(size_t(n_chunks) * 2 * L);
   scratch.chunk_done.assign(n_chunks, 0);
@@ -48,14 +47,14 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
     for (int q = 1; q < 6; ++q) LN::store(f + q * L, V{});
     LN::store(i, I{} - 1);
     // Lanes past the image's (or tile's) right or bottom edge start done.
-    const I outside = (lanes.col >= rect.w - (ch % chunks_x) * W) | (lanes.row >= rect.h - (ch / chunks_x) * H);
+    const I outside = (lanes.col >= rect.w - tile.x_of(ch)) | (lanes.row >= rect.h - tile.y_of(ch));
     LN::store(i + L, I{} + outside);
   }
   const AlphaRule<S> rule(p);
   TileBatch<S>& batch = scratch.batch;
   int alive = n_chunks;
-  for (int b0 = 0; b0 < count && alive > 0; b0 += TileBatch<S>::kSize) {
-    batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + start, count, b0, splats, rect);
+  for (int b0 = 0; b0 < tile.count && alive > 0; b0 += TileBatch<S>::kSize) {
+    batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + tile.start, tile.count, b0, splats, rect);
     for (int ch = 0; ch < n_chunks; ++ch) {
       const int n = batch.list_size(ch);
       if (scratch.chunk_done[ch] || n == 0) continue;
@@ -66,8 +65,8 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
       V dep = LN::load(f + 4 * L), acc = LN::load(f + 5 * L);
       I last = LN::load(fi);
       auto done = LN::load(fi + L) != 0;  // as a mask
-      const V px = LN::to_float(lanes.col + (rect.x0 + (ch % chunks_x) * W));
-      const V py = LN::to_float(lanes.row + (rect.y0 + (ch / chunks_x) * H));
+      const V px = LN::to_float(lanes.col + (rect.x0 + tile.x_of(ch)));
+      const V py = LN::to_float(lanes.row + (rect.y0 + tile.y_of(ch)));
       for (int j = 0; j < n; ++j) {
         const int kb = TileBatch<S>::entry_of(entries[j]);
         const Splat<S>& e = batch.sp[kb];
@@ -99,7 +98,7 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   for (int ch = 0; ch < n_chunks; ++ch) {
     const S* f = scratch.state.data() + size_t(ch) * 6 * L;
     const int32_t* fi = scratch.state_i.data() + size_t(ch) * 2 * L;
-    const int x_start = (ch % chunks_x) * W, y_start = (ch / chunks_x) * H;  // in the tile
+    const int x_start = tile.x_of(ch), y_start = tile.y_of(ch);  // in the tile
     for (int l = 0; l < L; ++l) {
       const int x = x_start + l % W, y = y_start + l / W;
       if (x >= rect.w || y >= rect.h) continue;
