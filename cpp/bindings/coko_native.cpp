@@ -149,7 +149,7 @@ void rasterize_fwd(CArray<const S> means2d, CArray<const S> conics, CArray<const
                    CArray<const int32_t> tile_gauss, CArray<const int32_t> tile_slot,
                    CArray<const int64_t> gauss_offsets, const cr::CompositeParams& params, CArray<S> out_rgb,
                    CArray<S> out_depth, CArray<S> out_alpha, CArray<S> out_T, CArray<int32_t> out_last,
-                   int num_threads) {
+                   int num_threads, cr::CompositeRecord* record) {
   const int64_t n = int64_t(means2d.shape(0));
   const int64_t h = params.height, w = params.width;
   check_shape(means2d, {n, 2}, "means2d");
@@ -167,7 +167,7 @@ void rasterize_fwd(CArray<const S> means2d, CArray<const S> conics, CArray<const
   nb::gil_scoped_release release;
   cr::rasterize_forward(means2d.data(), conics.data(), opacities.data(), colors.data(), depths.data(), radii.data(),
                         n, bins, params, out_rgb.data(), out_depth.data(), out_alpha.data(), out_T.data(),
-                        out_last.data(), num_threads);
+                        out_last.data(), num_threads, record);
 }
 
 template <typename S>
@@ -177,7 +177,8 @@ void rasterize_bwd(CArray<const S> means2d, CArray<const S> conics, CArray<const
                    CArray<const int64_t> gauss_offsets, const cr::CompositeParams& params, CArray<const S> final_T,
                    CArray<const int32_t> last, CArray<const S> v_rgb, CArray<const S> v_depth,
                    CArray<const S> v_alpha, bool need_geometry, CArray<S> v_means2d, CArray<S> v_conics,
-                   CArray<S> v_opacities, CArray<S> v_colors, CArray<S> v_depths, int num_threads) {
+                   CArray<S> v_opacities, CArray<S> v_colors, CArray<S> v_depths, int num_threads,
+                   const cr::CompositeRecord* record) {
   const int64_t n = int64_t(means2d.shape(0));
   const int64_t h = params.height, w = params.width;
   check_shape(means2d, {n, 2}, "means2d");
@@ -201,7 +202,7 @@ void rasterize_bwd(CArray<const S> means2d, CArray<const S> conics, CArray<const
   cr::rasterize_backward(means2d.data(), conics.data(), opacities.data(), colors.data(), depths.data(), radii.data(),
                          n, bins, params, final_T.data(), last.data(), v_rgb.data(), v_depth.data(), v_alpha.data(),
                          need_geometry, v_means2d.data(), v_conics.data(), v_opacities.data(), v_colors.data(),
-                         v_depths.data(), num_threads);
+                         v_depths.data(), num_threads, record);
 }
 
 template <typename scalar_t>
@@ -267,13 +268,14 @@ void def_typed(nb::module_& m) {
   m.def("_rasterize_fwd", &rasterize_fwd<S>, nb::arg("means2d"), nb::arg("conics"), nb::arg("opacities"),
         nb::arg("colors"), nb::arg("depths"), nb::arg("radii"), nb::arg("tile_offsets"), nb::arg("tile_gauss"),
         nb::arg("tile_slot"), nb::arg("gauss_offsets"), nb::arg("params"), nb::arg("out_rgb"), nb::arg("out_depth"),
-        nb::arg("out_alpha"), nb::arg("out_T"), nb::arg("out_last"), nb::arg("num_threads") = 0);
+        nb::arg("out_alpha"), nb::arg("out_T"), nb::arg("out_last"), nb::arg("num_threads") = 0,
+        nb::arg("record").none() = nb::none());
   m.def("_rasterize_bwd", &rasterize_bwd<S>, nb::arg("means2d"), nb::arg("conics"), nb::arg("opacities"),
         nb::arg("colors"), nb::arg("depths"), nb::arg("radii"), nb::arg("tile_offsets"), nb::arg("tile_gauss"),
         nb::arg("tile_slot"), nb::arg("gauss_offsets"), nb::arg("params"), nb::arg("final_T"), nb::arg("last"),
         nb::arg("v_rgb"), nb::arg("v_depth"), nb::arg("v_alpha"), nb::arg("need_geometry"), nb::arg("v_means2d"),
         nb::arg("v_conics"), nb::arg("v_opacities"), nb::arg("v_colors"), nb::arg("v_depths"),
-        nb::arg("num_threads") = 0);
+        nb::arg("num_threads") = 0, nb::arg("record").none() = nb::none());
   m.def("_quat_to_rotmat", &quat_to_rotmat_binding<S>, nb::arg("quats"), nb::arg("out"), nb::arg("num_threads") = 0);
   m.def("_pose_normal_equations", &pose_normal_equations<S>, nb::arg("means_cam"), nb::arg("means2d"),
         nb::arg("conics"), nb::arg("opacities"), nb::arg("colors"), nb::arg("depths"), nb::arg("radii"),
@@ -335,6 +337,15 @@ NB_MODULE(_native, m) {
 
   nb::class_<cr::PinholeCamera>(m, "_PinholeCamera");
   nb::class_<cr::CompositeParams>(m, "_CompositeParams");
+  // What _rasterize_fwd gathered per tile, for _rasterize_bwd of the same outputs to replay.
+  nb::class_<cr::CompositeRecord>(m, "_CompositeRecord")
+      .def(nb::init<>())
+      .def_prop_ro("nbytes", [](const cr::CompositeRecord& r) {
+        size_t total = 0;
+        for (const cr::TileRecord& t : r.tiles)
+          total += t.splats.size() + 4 * (t.items.size() + t.list_len.size()) + 8 * t.batch_items.size();
+        return total;
+      });
   m.def("_make_camera", &make_camera, nb::arg("viewmat"), nb::arg("fx"), nb::arg("fy"), nb::arg("cx"), nb::arg("cy"),
         nb::arg("width"), nb::arg("height"), nb::arg("near_plane"), nb::arg("far_plane"));
   m.def("_make_composite_params", &make_composite_params, nb::arg("width"), nb::arg("height"), nb::arg("tile_size"),

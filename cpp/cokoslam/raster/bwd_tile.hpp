@@ -41,11 +41,13 @@ COKO_INLINE void add_product(S* acc, typename Lanes<S, L>::V x, typename Lanes<S
 // One tile, chunk by chunk and batch by batch (see fwd_tile), back to front: each chunk walks
 // its overlapping entries from the last one counted at any of its pixels. Gradient sums go to
 // per-entry, per-lane accumulators, reduced into the entries' slots after each batch in a fixed
-// order.
+// order. With `rec` (the forward's record of this tile) the batches are replayed from it, bit for
+// bit what gathering would give, and `splats` is not read; a batch it lacks sets *missing and
+// ends the tile (the caller then runs again without records).
 template <typename S, int L, int W, bool GEOM, bool Fused>
 COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
                           BwdScratch<S>& scratch, const S* final_T, const int32_t* last_in, const S* v_rgb,
-                          const S* v_depth, const S* v_alpha, S* slots) {
+                          const S* v_depth, const S* v_alpha, S* slots, const TileRecord* rec, uint8_t* missing) {
   using LN = Lanes<S, L>;
   using V = typename LN::V;
   using I = typename LN::I;
@@ -84,7 +86,12 @@ COKO_INLINE void bwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   constexpr int kBatch = TileBatch<S>::kSize;
   TileBatch<S>& batch = scratch.batch;
   for (int b0 = tile_last < 0 ? -1 : tile_last / kBatch * kBatch; b0 >= 0; b0 -= kBatch) {
-    batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + tile.start, tile.count, b0, splats, rect);
+    if (!rec) {
+      batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + tile.start, tile.count, b0, splats, rect);
+    } else if (!batch.load(*rec, tile.count, b0, rect, W, H)) {
+      *missing = 1;
+      return;
+    }
     const size_t acc_size = size_t(batch.size) * kSlotSize * L;
     if (scratch.acc.size() < acc_size) scratch.acc.resize(acc_size);
     std::fill_n(scratch.acc.begin(), acc_size, S(0));

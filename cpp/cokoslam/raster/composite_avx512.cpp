@@ -36,25 +36,26 @@ namespace coko::raster {
 
 void fwd_tile_avx512(int64_t t, const BinsView& bins, const Splat<float>* splats, const CompositeParams& p,
                      FwdScratch<float>& scratch, float* out_rgb, float* out_depth, float* out_alpha, float* out_T,
-                     int32_t* out_last) {
+                     int32_t* out_last, TileRecord* rec) {
   fwd_tile<float, kAvx512Lanes, kAvx512ChunkWidth, true>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha,
-                                                       out_T, out_last);
+                                                       out_T, out_last, rec);
 }
 
 template <bool GEOM>
 void bwd_tile_avx512(int64_t t, const BinsView& bins, const Splat<float>* splats, const CompositeParams& p,
                      BwdScratch<float>& scratch, const float* final_T, const int32_t* last, const float* v_rgb,
-                     const float* v_depth, const float* v_alpha, float* slots) {
+                     const float* v_depth, const float* v_alpha, float* slots, const TileRecord* rec,
+                     uint8_t* missing) {
   bwd_tile<float, kAvx512Lanes, kAvx512ChunkWidth, GEOM, true>(t, bins, splats, p, scratch, final_T, last, v_rgb,
-                                                             v_depth, v_alpha, slots);
+                                                             v_depth, v_alpha, slots, rec, missing);
 }
 
 template void bwd_tile_avx512<true>(int64_t, const BinsView&, const Splat<float>*, const CompositeParams&,
                                     BwdScratch<float>&, const float*, const int32_t*, const float*, const float*,
-                                    const float*, float*);
+                                    const float*, float*, const TileRecord*, uint8_t*);
 template void bwd_tile_avx512<false>(int64_t, const BinsView&, const Splat<float>*, const CompositeParams&,
                                      BwdScratch<float>&, const float*, const int32_t*, const float*, const float*,
-                                     const float*, float*);
+                                     const float*, float*, const TileRecord*, uint8_t*);
 
 }  // namespace coko::raster
 #endif

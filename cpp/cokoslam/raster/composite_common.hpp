@@ -168,6 +168,33 @@ struct TileChunks {
 template <int L>
 constexpr int kSpanRows = L > 8 ? 8 : L;
 
+// The compositing kernel variant that rasterize_forward and rasterize_backward run for scalar type
+// S at the current SIMD level: a record is replayed only by the variant that made it.
+template <typename S>
+int composite_variant() {
+  return sizeof(S) == 4 ? int(simd_level()) : 100;
+}
+
+// What the forward kernel gathered for one tile, batch by batch, for the backward to replay
+// instead of gathering again (gathering was about a third of the backward's time): the batches'
+// splats in list order, and each batch's chunk lists, concatenated.
+struct TileRecord {
+  std::vector<unsigned char> splats;  // Splat<S> of the gathered entries, [batches * kSize] at most
+  std::vector<uint32_t> items;        // the chunk lists of batch 0, then batch 1, ...
+  std::vector<int32_t> list_len;      // [batch * n_chunks + chunk]
+  std::vector<int64_t> batch_items;   // [batch]: where the batch's lists start in items
+  void clear() { splats.clear(), items.clear(), list_len.clear(), batch_items.clear(); }
+  int batches() const { return int(batch_items.size()); }
+};
+
+// A forward call's records, one per tile, and the kernel variant that made them: a backward
+// replays them only with the same variant (same lanes, chunk shape and scalar type) and tiles.
+struct CompositeRecord {
+  int variant = -1;  // -1: empty
+  int64_t n_tiles = 0, n_isect = 0;
+  std::vector<TileRecord> tiles;
+};
+
 // One batch of a tile's entries [first, first + size) (in list order, so front to back): their
 // splats and, for each chunk, the batch entries whose visited pixels (footprint_row_spans) meet
 // it, ascending, each with the chunk's lanes it covers. Kernels walk a tile batch by batch, so a
@@ -241,6 +268,43 @@ struct TileBatch {
         }
       }
     }
+  }
+
+  // Appends this batch (the one just gathered) to the tile's record.
+  void save(TileRecord& rec) const {
+    const size_t n_lists = size_t(chunks_x) * chunks_y;
+    const unsigned char* bytes = reinterpret_cast<const unsigned char*>(sp.data());
+    rec.splats.insert(rec.splats.end(), bytes, bytes + size_t(size) * sizeof(Splat<S>));
+    rec.batch_items.push_back(int64_t(rec.items.size()));
+    for (size_t ch = 0; ch < n_lists; ++ch) {
+      rec.list_len.push_back(list_len[ch]);
+      rec.items.insert(rec.items.end(), lists.begin() + ch * kSize, lists.begin() + ch * kSize + list_len[ch]);
+    }
+  }
+
+  // Restores the batch starting at entry batch_first from a record `save` wrote for this tile,
+  // exactly as `gather` would make it. False when the record does not hold that batch.
+  bool load(const TileRecord& rec, int tile_count, int batch_first, const TileRect& rect, int W, int H) {
+    const int b = batch_first / kSize;
+    if (batch_first % kSize != 0 || b >= rec.batches()) return false;
+    first = batch_first;
+    size = std::min(kSize, tile_count - first);
+    chunks_x = (rect.w + W - 1) / W;
+    chunks_y = (rect.h + H - 1) / H;
+    const size_t n_lists = size_t(chunks_x) * chunks_y;
+    const size_t bytes = size_t(size) * sizeof(Splat<S>);
+    if ((size_t(b) + 1) * n_lists > rec.list_len.size() || size_t(first) * sizeof(Splat<S>) + bytes > rec.splats.size())
+      return false;
+    if (sp.size() < size_t(kSize)) sp.resize(kSize);
+    if (lists.size() < size_t(kSize) * n_lists) lists.resize(size_t(kSize) * n_lists);
+    std::memcpy(sp.data(), rec.splats.data() + size_t(first) * sizeof(Splat<S>), bytes);
+    list_len.assign(rec.list_len.begin() + b * n_lists, rec.list_len.begin() + (b + 1) * n_lists);
+    const uint32_t* item = rec.items.data() + rec.batch_items[b];
+    for (size_t ch = 0; ch < n_lists; ++ch) {
+      std::memcpy(lists.data() + ch * kSize, item, size_t(list_len[ch]) * sizeof(uint32_t));
+      item += list_len[ch];
+    }
+    return true;
   }
 
   const uint32_t* list(int chunk) const { return lists.data() + size_t(chunk) * kSize; }

@@ -25,10 +25,12 @@ struct FwdScratch {
 // One tile. Each chunk (a block of W x L/W pixels, ChunkShape) walks, front to back, the entries
 // whose footprint meets it, with its state in registers, and stops once all its pixels are done.
 // The tile is walked in batches (TileBatch); the chunks keep their state between batches, and the
-// tile stops gathering when every chunk is done.
+// tile stops gathering when every chunk is done. With `rec`, every gathered batch is also saved
+// there for the backward (TileRecord).
 template <typename S, int L, int W, bool Fused>
 COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
-                          FwdScratch<S>& scratch, S* out_rgb, S* out_depth, S* out_alpha, S* out_T, int32_t* out_last) {
+                          FwdScratch<S>& scratch, S* out_rgb, S* out_depth, S* out_alpha, S* out_T, int32_t* out_last,
+                          TileRecord* rec) {
   using LN = Lanes<S, L>;
   using V = typename LN::V;
   using I = typename LN::I;
@@ -53,8 +55,10 @@ COKO_INLINE void fwd_tile(int64_t t, const BinsView& bins, const Splat<S>* splat
   const AlphaRule<S> rule(p);
   TileBatch<S>& batch = scratch.batch;
   int alive = n_chunks;
+  if (rec) rec->clear(), rec->splats.reserve(size_t(tile.count) * sizeof(Splat<S>));
   for (int b0 = 0; b0 < tile.count && alive > 0; b0 += TileBatch<S>::kSize) {
     batch.template gather<W, H, kSpanRows<L>>(bins.tile_gauss + tile.start, tile.count, b0, splats, rect);
+    if (rec) batch.save(*rec);
     for (int ch = 0; ch < n_chunks; ++ch) {
       const int n = batch.list_size(ch);
       if (scratch.chunk_done[ch] || n == 0) continue;

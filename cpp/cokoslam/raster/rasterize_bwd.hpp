@@ -33,6 +33,8 @@ void rasterize_backward(const scalar_t* means2d,    // [N, 2]
                         scalar_t* v_opacities,      // [N] out
                         scalar_t* v_colors,         // [N, 3] out
                         scalar_t* v_depths,         // [N] out
-                        int num_threads);
+                        int num_threads,
+                        // rasterize_forward's record of these outputs (replaces gathering), or nullptr
+                        const CompositeRecord* record = nullptr);
 
 }  // namespace coko::raster

@@ -25,16 +25,19 @@ namespace {
 
 COKO_TARGET_AVX2_FMA void fwd_tile_avx2(int64_t t, const BinsView& bins, const Splat<float>* splats,
                                          const CompositeParams& p, FwdScratch<float>& scratch, float* out_rgb,
-                                         float* out_depth, float* out_alpha, float* out_T, int32_t* out_last) {
-  fwd_tile<float, kLanes, kAvx2ChunkWidth, true>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T, out_last);
+                                         float* out_depth, float* out_alpha, float* out_T, int32_t* out_last,
+                                         TileRecord* rec) {
+  fwd_tile<float, kLanes, kAvx2ChunkWidth, true>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha, out_T, out_last,
+                                                 rec);
 }
 
 // Portable variant: SSE2 vectors of floats, or scalars for float64.
 template <typename S>
 void fwd_tile_generic(int64_t t, const BinsView& bins, const Splat<S>* splats, const CompositeParams& p,
-                      FwdScratch<S>& scratch, S* out_rgb, S* out_depth, S* out_alpha, S* out_T, int32_t* out_last) {
+                      FwdScratch<S>& scratch, S* out_rgb, S* out_depth, S* out_alpha, S* out_T, int32_t* out_last,
+                      TileRecord* rec) {
   fwd_tile<S, sizeof(S) == 4 ? kPortableLanes : 1, sizeof(S) == 4 ? kPortableLanes : 1, false>(t, bins, splats, p, scratch, out_rgb, out_depth, out_alpha,
-                                                          out_T, out_last);
+                                                          out_T, out_last, rec);
 }
 
 }  // namespace
@@ -42,7 +45,8 @@ void fwd_tile_generic(int64_t t, const BinsView& bins, const Splat<S>* splats, c
 template <typename S>
 void rasterize_forward(const S* means2d, const S* conics, const S* opacities, const S* colors, const S* depths,
                        const int32_t* radii, int64_t n, const BinsView& bins, const CompositeParams& p, S* out_rgb,
-                       S* out_depth, S* out_alpha, S* out_T, int32_t* out_last, int num_threads) {
+                       S* out_depth, S* out_alpha, S* out_T, int32_t* out_last, int num_threads,
+                       CompositeRecord* record) {
   std::vector<Splat<S>>& splats = reusable_buffer<Splat<S>, 0>();
   make_splats(means2d, conics, opacities, colors, depths, radii, n, p, num_threads, splats);
   auto tile_fn = &fwd_tile_generic<S>;
@@ -54,21 +58,28 @@ void rasterize_forward(const S* means2d, const S* conics, const S* opacities, co
 #endif
   }
   const int64_t n_tiles = int64_t(tiles_x(p)) * tiles_y(p);
+  if (record) {
+    record->variant = composite_variant<S>();
+    record->n_tiles = n_tiles;
+    record->n_isect = bins.n_isect;
+    record->tiles.resize(n_tiles);
+  }
   // Tiles are independent and each writes only its own pixels: any schedule gives the same bits.
 #pragma omp parallel num_threads(threads_for(bins.n_isect, 2048, num_threads))
   {
     thread_local FwdScratch<S> scratch;  // reused across calls (OpenMP threads persist)
 #pragma omp for schedule(dynamic, 1)
     for (int64_t t = 0; t < n_tiles; ++t)
-      tile_fn(t, bins, splats.data(), p, scratch, out_rgb, out_depth, out_alpha, out_T, out_last);
+      tile_fn(t, bins, splats.data(), p, scratch, out_rgb, out_depth, out_alpha, out_T, out_last,
+              record ? &record->tiles[t] : nullptr);
   }
 }
 
 template void rasterize_forward<float>(const float*, const float*, const float*, const float*, const float*,
                                        const int32_t*, int64_t, const BinsView&, const CompositeParams&, float*,
-                                       float*, float*, float*, int32_t*, int);
+                                       float*, float*, float*, int32_t*, int, CompositeRecord*);
 template void rasterize_forward<double>(const double*, const double*, const double*, const double*, const double*,
                                         const int32_t*, int64_t, const BinsView&, const CompositeParams&, double*,
-                                        double*, double*, double*, int32_t*, int);
+                                        double*, double*, double*, int32_t*, int, CompositeRecord*);
 
 }  // namespace coko::raster

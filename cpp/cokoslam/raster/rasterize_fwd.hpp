@@ -28,6 +28,7 @@ void rasterize_forward(const scalar_t* means2d,    // [N, 2]
                        scalar_t* out_alpha,   // [H, W] sum_i w_i
                        scalar_t* out_T,       // [H, W] final transmittance (for the backward)
                        int32_t* out_last,     // [H, W] tile-list position of the last counted Gaussian, -1: none
-                       int num_threads);
+                       int num_threads,
+                       CompositeRecord* record = nullptr);  // when given: filled for rasterize_backward
 
 }  // namespace coko::raster

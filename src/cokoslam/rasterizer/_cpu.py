@@ -1,7 +1,9 @@
 """backend="cpu": autograd over the native C++/OpenMP kernels (cpp/cokoslam/raster/).
 
 Forward: _project -> _bin_tiles -> _rasterize_fwd. Backward: _rasterize_bwd -> _project_bwd,
-both hand-written. Tensors cross into C++ zero-copy (contiguous CPU tensors through DLPack).
+both hand-written. When gradients will be needed, _rasterize_fwd fills a _CompositeRecord of what it
+gathered per tile, and _rasterize_bwd replays it instead of gathering again (the same bits).
+Tensors cross into C++ zero-copy (contiguous CPU tensors through DLPack).
 """
 
 from __future__ import annotations
@@ -64,12 +66,15 @@ class _RenderFunction(torch.autograd.Function):
         alpha = torch.empty(h, w, dtype=dtype)
         final_t = torch.empty(h, w, dtype=dtype)
         last = torch.empty(h, w, dtype=torch.int32)
+        # With gradients to come, the kernel keeps what it gathered per tile, so that the backward
+        # replays it instead of gathering again (a few MB per view; freed with the graph).
+        record = nm._CompositeRecord() if any(ctx.needs_input_grad[:5]) else None
         nm._rasterize_fwd(
-            means2d, conics, o, c, depths, radii, *bins, params, rgb, depth, alpha, final_t, last, threads
+            means2d, conics, o, c, depths, radii, *bins, params, rgb, depth, alpha, final_t, last, threads, record
         )
 
         ctx.save_for_backward(means, quats, scales, opacities, colors, means2d, conics, depths, radii, final_t, last)
-        ctx.native = (cam, params, bins, settings.eps2d, threads)
+        ctx.native = (cam, params, bins, settings.eps2d, threads, record)
         ctx.mark_non_differentiable(radii)
         return rgb, depth, alpha, radii
 
@@ -83,7 +88,7 @@ class _RenderFunction(torch.autograd.Function):
     ) -> tuple[torch.Tensor | None, ...]:
         nm = native_module()
         means, quats, scales, opacities, colors, means2d, conics, depths, radii, final_t, last = ctx.saved_tensors
-        cam, params, bins, eps2d, threads = ctx.native
+        cam, params, bins, eps2d, threads, record = ctx.native
         need = ctx.needs_input_grad[:5]
         # Tracking needs only means/quats; colour-only mapping skips the geometric gradients.
         need_geometry = any(need[:3])
@@ -98,7 +103,7 @@ class _RenderFunction(torch.autograd.Function):
         nm._rasterize_bwd(
             means2d, conics, o, c, depths, radii, *bins, params, final_t, last,
             v_rgb.contiguous(), v_depth.contiguous(), v_alpha.contiguous(), need_geometry,
-            v_means2d, v_conics, v_opacities, v_colors, v_depths, threads,
+            v_means2d, v_conics, v_opacities, v_colors, v_depths, threads, record,
         )  # fmt: skip
         v_means = v_quats = v_scales = None
         if need_geometry:
