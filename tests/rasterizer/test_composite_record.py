@@ -109,3 +109,21 @@ def test_a_record_of_other_bins_is_not_replayed(make_scene, native) -> None:  # 
     other.forward(record)
     out = p.forward()
     _assert_bitwise(p.backward(out, record), p.backward(out))
+
+
+def test_render_gradients_are_the_same_without_the_record(make_scene, monkeypatch) -> None:  # noqa: ANN001
+    """Through autograd (render): the record is made only when gradients will be needed, and the
+    gradients are the ones gathering again gives (rasterizer._cpu.REPLAY_GATHER off)."""
+    from cokoslam.rasterizer import _cpu, render
+
+    scene = make_scene(5000, 40, 30, seed=11)
+
+    def grads() -> list[torch.Tensor]:
+        s = scene.with_grad()
+        out = render(*s.gaussians, s.camera, SETTINGS, backend="cpu")
+        (out.rgb.sum() + out.depth.sum() + 0.5 * out.alpha.sum()).backward()
+        return [t.grad for t in s.gaussians]
+
+    replayed = grads()
+    monkeypatch.setattr(_cpu, "REPLAY_GATHER", False)
+    _assert_bitwise(replayed, grads())

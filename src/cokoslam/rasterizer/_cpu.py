@@ -35,6 +35,11 @@ def _native_params(camera: Camera, settings: RasterSettings) -> tuple[Any, Any]:
     return cam, params
 
 
+# Whether the backward replays the forward's per-tile gather (_CompositeRecord); the same bits
+# either way. Off only to measure the difference (benchmarks/bm_replay.py).
+REPLAY_GATHER = True
+
+
 class _RenderFunction(torch.autograd.Function):
     @staticmethod
     def forward(  # type: ignore[override]
@@ -68,7 +73,7 @@ class _RenderFunction(torch.autograd.Function):
         last = torch.empty(h, w, dtype=torch.int32)
         # With gradients to come, the kernel keeps what it gathered per tile, so that the backward
         # replays it instead of gathering again (a few MB per view; freed with the graph).
-        record = nm._CompositeRecord() if any(ctx.needs_input_grad[:5]) else None
+        record = nm._CompositeRecord() if REPLAY_GATHER and any(ctx.needs_input_grad[:5]) else None
         nm._rasterize_fwd(
             means2d, conics, o, c, depths, radii, *bins, params, rgb, depth, alpha, final_t, last, threads, record
         )
