@@ -9,13 +9,16 @@ held-out test views (ground-truth poses, views the system never saw).
 
 Variants: `shipped` (the run's config), `before` (this refinement as it was before the frustum
 gather got its own backward and Adam became torch's fused one: autograd's x[index] and the
-per-tensor Adam loop, the same steps), and any `--variant "LABEL:K=V;K=V"` over RefineParams fields
+per-tensor Adam loop, the same steps), `gather` (shipped, with the rasterizer's backward gathering
+each tile again instead of replaying the forward's record: rasterizer._cpu.REPLAY_GATHER off, the
+same bits), and any `--variant "LABEL:K=V;K=V"` over RefineParams fields
 (`coarse_fraction`, `min_passes`, `iterations`, `lr_scales`, ...). Several `--seeds` repeat every
 variant with another random view order.
 
 Usage:
     .venv/bin/python benchmarks/bm_refine.py runs/demo-2a
     .venv/bin/python benchmarks/bm_refine.py RUN --variants before,shipped --variant "coarse 0.5:coarse_fraction=0.5" --seeds 0,1
+    .venv/bin/python benchmarks/bm_refine.py RUN --variants shipped,gather,shipped   # the record replayed vs gathering again
     .venv/bin/python benchmarks/bm_refine.py RUN --variants "" --stages 16,8,4   # the native stages' milliseconds only
 """
 
@@ -114,6 +117,18 @@ def native_stage_ms(g: dict, views: list, tile_sizes: list[int], threads: int, f
     return rows
 
 
+@contextlib.contextmanager
+def backward_gathering_again():
+    """The rasterizer's backward as it was before it replayed the forward's per-tile record."""
+    from cokoslam.rasterizer import _cpu
+
+    _cpu.REPLAY_GATHER = False
+    try:
+        yield
+    finally:
+        _cpu.REPLAY_GATHER = True
+
+
 def parse_variant(text: str) -> tuple[str, dict[str, float]]:
     label, _, body = text.partition(":")
     if not body:
@@ -131,7 +146,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", type=Path, help="a finished run folder (config.yaml, server.json, store/)")
     ap.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the run's config)")
-    ap.add_argument("--variants", default="before,shipped", help="comma-separated built-in variants: before, shipped ('' for none)")
+    ap.add_argument("--variants", default="before,shipped", help="comma-separated built-in variants: before, gather, shipped ('' for none)")
     ap.add_argument("--variant", action="append", default=[], help='"LABEL:K=V;K=V" over RefineParams fields (repeatable)')
     ap.add_argument("--seeds", default="0", help="comma-separated view-order seeds, every variant run with each")
     ap.add_argument("--threads", type=int, default=2, help="torch / native threads (the demo's final merge uses every core)")
@@ -174,8 +189,8 @@ def main() -> int:
 
     variants: list[tuple[str, dict[str, float]]] = [(v, {}) for v in args.variants.split(",") if v]
     for v, _ in variants:
-        if v not in ("before", "shipped"):
-            raise SystemExit(f"--variants: unknown built-in variant {v!r} (before, shipped)")
+        if v not in ("before", "gather", "shipped"):
+            raise SystemExit(f"--variants: unknown built-in variant {v!r} (before, gather, shipped)")
     variants += [parse_variant(v) for v in args.variant]
     fields = {f.name for f in dataclasses.fields(p.refine)}
     for label, kv in variants:
@@ -198,7 +213,8 @@ def main() -> int:
         for label, kv in variants:
             ints = {k: int(v) for k, v in kv.items() if k in ("iterations", "seed", "eval_views")}
             params = dataclasses.replace(p.refine, seed=seed, eval_views=0, **{**kv, **ints})
-            with refinement_before_fast_steps() if label == "before" else contextlib.nullcontext():
+            steps = {"before": refinement_before_fast_steps, "gather": backward_gathering_again}.get(label, contextlib.nullcontext)
+            with steps():
                 t0 = time.perf_counter()
                 result = refine(g, views, params, rcfg)
                 seconds = time.perf_counter() - t0
