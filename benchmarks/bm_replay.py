@@ -29,30 +29,20 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine  # noqa: E402
-from bm_simd import room_cases, store_cases  # noqa: E402
+from bm_simd import forward_backward, loss_weights, room_cases, store_cases  # noqa: E402
 
 
 def measure(cases, threads: int, repeats: int) -> list[dict]:  # noqa: ANN001
     import torch
 
-    from cokoslam.rasterizer import RasterSettings, render
+    from cokoslam.rasterizer import RasterSettings
     from cokoslam.rasterizer import _cpu
 
     torch.set_num_threads(threads)
     settings = RasterSettings(num_threads=threads)
     rows = []
     for name, tensors, camera in cases:
-        h, w = camera.height, camera.width
-        gen = torch.Generator().manual_seed(0)
-        weights = (torch.rand(h, w, 3, generator=gen), torch.rand(h, w, generator=gen), torch.rand(h, w, generator=gen))
-
-        def forward_backward():  # noqa: ANN202
-            params = [t.detach().requires_grad_() for t in tensors]
-            out = render(*params, camera, settings, backend="cpu")
-            loss = (out.rgb * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
-            loss.backward()
-            return out, [p.grad for p in params]
-
+        weights = loss_weights(camera)
         times: dict[bool, list[float]] = {True: [], False: []}
         results = {}
         try:
@@ -60,7 +50,7 @@ def measure(cases, threads: int, repeats: int) -> list[dict]:  # noqa: ANN001
                 for replay in (False, True):
                     _cpu.REPLAY_GATHER = replay
                     t0 = time.perf_counter()
-                    results[replay] = forward_backward()
+                    results[replay] = forward_backward(tensors, camera, settings, weights)
                     if rep:
                         times[replay].append((time.perf_counter() - t0) * 1e3)
         finally:

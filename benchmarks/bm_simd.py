@@ -72,6 +72,27 @@ def store_cases(run: Path) -> list[tuple[str, tuple, object]]:
     return cases
 
 
+def loss_weights(camera):  # noqa: ANN001, ANN201
+    """Fixed random per-pixel weights of (rgb, depth, alpha): the loss <weights, outputs>."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    h, w = camera.height, camera.width
+    return torch.rand(h, w, 3, generator=gen), torch.rand(h, w, generator=gen), torch.rand(h, w, generator=gen)
+
+
+def forward_backward(tensors, camera, settings, weights):  # noqa: ANN001, ANN201
+    """One render through autograd and the backward of <weights, (rgb, depth, alpha)>, as the
+    mapper's loss reaches the rasterizer: (the render, the gradients of the five inputs)."""
+    from cokoslam.rasterizer import render
+
+    params = [t.detach().requires_grad_() for t in tensors]
+    out = render(*params, camera, settings, backend="cpu")
+    loss = (out.rgb * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
+    loss.backward()
+    return out, [p.grad for p in params]
+
+
 def measure(cases, levels: list[str], threads: int, repeats: int) -> list[dict]:  # noqa: ANN001
     import torch
 
@@ -83,20 +104,11 @@ def measure(cases, levels: list[str], threads: int, repeats: int) -> list[dict]:
     settings = RasterSettings(num_threads=threads)
     rows = []
     for name, tensors, camera in cases:
-        h, w = camera.height, camera.width
-        gen = torch.Generator().manual_seed(0)
-        weights = (torch.rand(h, w, 3, generator=gen), torch.rand(h, w, generator=gen), torch.rand(h, w, generator=gen))
+        weights = loss_weights(camera)
 
         def forward():  # noqa: ANN202
             with torch.no_grad():
                 return render(*tensors, camera, settings, backend="cpu")
-
-        def forward_backward():  # noqa: ANN202
-            params = [t.detach().requires_grad_() for t in tensors]
-            out = render(*params, camera, settings, backend="cpu")
-            loss = (out.rgb * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
-            loss.backward()
-            return out, [p.grad for p in params]
 
         times = {level: {"fwd": [], "fwdbwd": []} for level in levels}
         results = {}
@@ -106,7 +118,7 @@ def measure(cases, levels: list[str], threads: int, repeats: int) -> list[dict]:
                 t0 = time.perf_counter()
                 forward()
                 t1 = time.perf_counter()
-                out, grads = forward_backward()
+                out, grads = forward_backward(tensors, camera, settings, weights)
                 t2 = time.perf_counter()
                 if rep:
                     times[level]["fwd"].append((t1 - t0) * 1e3)
