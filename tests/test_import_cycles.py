@@ -20,7 +20,7 @@ LAYERS = (
     ("agent", "server"),
     ("losses",),
     ("config", "datasets", "features", "live", "rasterizer", "synth", "transport"),
-    ("errors", "fileio", "gaussians", "geometry", "progress", "types"),
+    ("errors", "fileio", "gaussians", "geometry", "progress", "threads", "types"),
 )
 
 

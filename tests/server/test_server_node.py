@@ -2,6 +2,7 @@
 reason) while a valid two-agent run still completes, merges what it can and answers the agents."""
 
 import json
+import os
 import struct
 import threading
 import time
@@ -18,6 +19,7 @@ from cokoslam.config import load_config
 from cokoslam.datasets import load_dataset
 from cokoslam.launch import free_tcp_port
 from cokoslam.server.node import run_server
+from cokoslam.threads import omp_threads, open3d, set_open3d_threads
 from cokoslam.transport.messages import DoneMessage
 from cokoslam.transport import wire
 from cokoslam.transport.wire import encode
@@ -99,11 +101,13 @@ def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path
     result: dict = {}
     threads_before = torch.get_num_threads()
     torch.set_num_threads(1)
+    set_open3d_threads(1)  # as a server started with OMP_NUM_THREADS=1 beside two agents
 
     def serve() -> None:  # the final merge switches to merge_threads (what `coko run` passes: every core)
         result.update(summary=run_server(cfg, endpoint, out, expect=2, run_id=RUN, progress=False, idle_timeout_s=120,
                                          merge_threads=2))
         result["merge_threads"] = torch.get_num_threads()
+        result["open3d_threads"] = open3d().utility.get_max_threads()
 
     server = threading.Thread(target=serve, daemon=True)
     server.start()
@@ -131,8 +135,10 @@ def test_server_rejects_malformed_messages_and_still_merges(tiny_scene, tmp_path
     finally:
         raw.close()
         torch.set_num_threads(threads_before)
+        set_open3d_threads(omp_threads())
     assert not server.is_alive(), "the server did not finish"
     assert result["merge_threads"] == 2
+    assert result["open3d_threads"] == min(2, os.cpu_count() or 1)  # Open3D clamps the limit to the cores
     summary = result["summary"]
     rejected = summary["transport"]["rejected"]
     # One rejection per hostile message, each with its own reason (the unparsable key is dropped

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cokoslam.geometry.se3 import rotation_angle_deg
+from cokoslam.threads import open3d
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +41,7 @@ class RGBDOdometry:
         max_rotation_deg: float = 20.0,
         min_fitness: float = 0.1,
     ) -> None:
-        import open3d as o3d
+        o3d = open3d()
 
         self._o3d = o3d
         odo = o3d.t.pipelines.odometry

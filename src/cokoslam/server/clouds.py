@@ -37,6 +37,7 @@ from cokoslam.rasterizer.pinhole import render_gaussians
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.projection import backproject_valid
 from cokoslam.geometry.se3 import invert, transform_points
+from cokoslam.threads import open3d
 from cokoslam.rasterizer import RasterSettings
 from cokoslam.rasterizer.visibility import covisible_with
 from cokoslam.transport.messages import SubmapMessage
@@ -179,7 +180,7 @@ def log_point_spacing(points: np.ndarray, fx: float, voxel: float) -> None:
 
 def voxel_downsample(points: np.ndarray, colors: np.ndarray | None, voxel: float) -> tuple[np.ndarray, np.ndarray | None]:
     """Average points (and colours) per voxel: bounds a cached cloud's size at the fine ICP resolution."""
-    import open3d as o3d
+    o3d = open3d()
 
     if voxel <= 0 or len(points) == 0:
         return points, colors

@@ -39,6 +39,7 @@ from typing import NamedTuple
 from cokoslam.fileio import write_atomic
 from cokoslam.config.schema import CokoConfig
 from cokoslam.progress import LineReporter, format_duration, is_terminal
+from cokoslam.threads import set_open3d_threads
 from cokoslam.transport.limits import WireError, WireLimits
 from cokoslam.transport.messages import DoneMessage, HeartbeatMessage, Message, SubmapMessage
 
@@ -191,7 +192,8 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
                run_id: str | None = None, progress: bool = True, idle_timeout_s: float | None = None,
                zenoh_config: Path | None = None, ack_link=None, merge_threads: int | None = None) -> dict:
     """Serve until every agent is done; returns the server summary (also in out_dir/server.json).
-    `merge_threads`: torch/OpenMP threads for the final solve, merge and refinement (default: as
+    `merge_threads`: threads for the registrations still queued when every agent is done (Open3D's)
+    and for the final solve, merge and refinement (torch's, OpenMP's and Open3D's; default: as
     started). A launcher that split the cores between the agents and the server passes all of them:
     the agents are done then, and the refinement is the run's last long step.
     `ack_link`: a LinkModel injecting faults into acks and pose corrections (tests).
@@ -267,9 +269,16 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
         handler = MessageHandler(store, link, state, ingest)
         log.info("server listening on %s (run %s), writing to %s", listen, run_id or "any", out_dir)
         last_activity = time.monotonic()
+        cores_free = False
         while not (state.complete(expect) and work.unfinished_tasks == 0):
             if failure:
                 raise failure[0]
+            if merge_threads and not cores_free and state.complete(expect):
+                # The agents are done: the registrations still queued may use their cores (Open3D's
+                # limit is process-wide, so the worker's next call sees it).
+                cores_free = True
+                log.info("agents done: Open3D on %d threads for the remaining registrations", merge_threads)
+                set_open3d_threads(merge_threads)
             write_atomic(status_path, json.dumps(state.as_dict()).encode(), durable=False)
             if lines is not None:
                 lines.report("server", lambda: server_line(state.as_dict()))
@@ -294,6 +303,7 @@ def run_server(cfg: CokoConfig, listen: str, out_dir: Path, resume: bool = False
 
             log.info("final merge on %d threads (was %d)", merge_threads, torch.get_num_threads())
             torch.set_num_threads(merge_threads)  # torch's and the native kernels' OpenMP threads
+            set_open3d_threads(merge_threads)
         summary = pipeline.finish()
         if pipeline.live is not None:
             pipeline.live.close()

@@ -56,6 +56,7 @@ from cokoslam.config.params import schema_defaults
 from cokoslam.config.schema import RegistrationConfig
 from cokoslam.geometry.se3 import rotation_angle_deg, transform_points
 from cokoslam.server.pose_graph import information_left_to_right
+from cokoslam.threads import open3d
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +131,7 @@ class RegistrationResult:
 
 
 def _cloud(points: np.ndarray, colors: np.ndarray | None = None):
-    import open3d as o3d
+    o3d = open3d()
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     if colors is not None:
@@ -139,7 +140,7 @@ def _cloud(points: np.ndarray, colors: np.ndarray | None = None):
 
 
 def _features(pc, p: RegistrationParams):
-    import open3d as o3d
+    o3d = open3d()
 
     down = pc.voxel_down_sample(p.voxel_size)
     down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius, max_nn=30))
@@ -167,7 +168,7 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
     (source [m, 3], target [m, 3] matched 3D keypoints, server/keypoints.py): RANSAC on them gives
     the coarse pose when it finds at least min_keypoint_inliers; otherwise FPFH + RANSAC does
     (with p.fpfh_fallback; without it the pair is rejected)."""
-    import open3d as o3d
+    o3d = open3d()
 
     reg = o3d.pipelines.registration
     t0 = time.perf_counter()
@@ -205,7 +206,7 @@ def register(source_points: np.ndarray, target_points: np.ndarray, p: Registrati
 
 def _pairs(idx: np.ndarray):
     """Open3D correspondences (i, i): source[i] is matched with target[i]."""
-    import open3d as o3d
+    o3d = open3d()
 
     return o3d.utility.Vector2iVector(np.repeat(np.asarray(idx, np.int32)[:, None], 2, axis=1))
 
@@ -213,7 +214,7 @@ def _pairs(idx: np.ndarray):
 def keypoint_coarse_pose(source: np.ndarray, target: np.ndarray, p: RegistrationParams) -> tuple[np.ndarray, int]:
     """(T_target_source [4, 4], inliers): RANSAC over matched 3D keypoints (source[i] <-> target[i]),
     then a least-squares refit on the inliers at keypoint_distance and at half of it."""
-    import open3d as o3d
+    o3d = open3d()
 
     reg = o3d.pipelines.registration
     if len(source) < 3:
@@ -254,7 +255,7 @@ def register_from_guess(source_points: np.ndarray, target_points: np.ndarray, T_
 
 def _information(src_fine, tgt_fine, T: np.ndarray, n_corr: int, p: RegistrationParams) -> np.ndarray:
     """The pose's information matrix in the pose graph's coordinates (zero without correspondences)."""
-    import open3d as o3d
+    o3d = open3d()
 
     if n_corr == 0:
         return np.zeros((6, 6))
@@ -272,7 +273,7 @@ def _polish(src, tgt, T: np.ndarray, p: RegistrationParams) -> np.ndarray:
     clouds are thinned to; on the demo's rd loops its poses were 1.8 cm off (median), these stages
     bring them to 1.1 cm (benchmarks/bm_loop_accuracy.py). A polish that moves the pose by more
     than icp_distance or 2 degrees slid somewhere else: the accepted pose is kept."""
-    import open3d as o3d
+    o3d = open3d()
 
     reg = o3d.pipelines.registration
     T_polished = T.copy()
@@ -298,7 +299,7 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     min_fitness; wrong FPFH poses that slide walls onto walls reach more. The keypoint matches
     already say which pose; the dense tests check that ICP converged (relative fitness) and that
     colours agree."""
-    import open3d as o3d
+    o3d = open3d()
 
     reg = o3d.pipelines.registration
     # Fine stage: point-to-plane ICP from the RANSAC pose, coarse to fine: 4x and 2x icp_distance on
