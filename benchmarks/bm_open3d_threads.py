@@ -5,9 +5,8 @@ Each case runs in a fresh process started with OMP_NUM_THREADS=1 (what the launc
 server beside two one-core agents on 2 cores): once importing Open3D directly (oneTBB's default,
 what the server did before cokoslam.threads), once through `cokoslam.threads.open3d()`. The steps
 are the server's registration's Open3D calls (normals, FPFH, RANSAC on the features, point-to-plane
-ICP) and the agent's tensor RGB-D odometry (torch imported first, as in both processes), on a synthetic bumpy surface of 40k points and a
-320x240 RGB-D pair rendered from it. Per step: wall and CPU milliseconds (best of --repeats) and
-their ratio, the cores it kept busy.
+ICP) on a synthetic bumpy surface of 40k points, with torch imported first, as in the server. Per
+step: wall and CPU milliseconds (best of --repeats) and their ratio, the cores it kept busy.
 
 Usage:
     .venv/bin/python benchmarks/bm_open3d_threads.py [--repeats 3] [--json]

@@ -4,11 +4,11 @@ The launcher gives each process its share of the cores through OMP_NUM_THREADS, 
 the native kernels follow. Open3D's point-cloud pipelines (normals, FPFH, RANSAC, ICP) run on
 oneTBB, which ignores that variable and takes every core: with OMP_NUM_THREADS=1 on 2 cores they
 kept 1.8-2.0 cores busy (benchmarks/bm_open3d_threads.py), so the server's registrations, started
-on one core beside two one-core agents, ran on both. (The agent's tensor RGB-D odometry stayed on
-one core on the demo's frames, but took two on a synthetic pair: it is limited too.) `open3d()`
-imports Open3D with its thread limit set to OMP_NUM_THREADS (once per process; unset or 0 leaves
-Open3D's default), and `set_open3d_threads` changes it later, as the server does when the agents
-are done and their cores are free.
+on one core beside two one-core agents, ran on both. The agent's RGB-D odometry goes through here
+too, so that no Open3D call of either process leaves its budget. `open3d()` imports Open3D with
+its thread limit set to OMP_NUM_THREADS (once per process; unset or 0 leaves Open3D's default),
+and `set_open3d_threads` changes it later, as the server does when the agents are done and their
+cores are free.
 """
 
 from __future__ import annotations

@@ -37,9 +37,9 @@ from cokoslam.rasterizer.pinhole import render_gaussians
 from cokoslam.gaussians.model import GaussianModel
 from cokoslam.geometry.projection import backproject_valid
 from cokoslam.geometry.se3 import invert, transform_points
-from cokoslam.threads import open3d
 from cokoslam.rasterizer import RasterSettings
 from cokoslam.rasterizer.visibility import covisible_with
+from cokoslam.threads import open3d
 from cokoslam.transport.messages import SubmapMessage
 from cokoslam.types import Intrinsics
 
