@@ -284,10 +284,12 @@ def build_agent(cfg: CokoConfig, agent_id: int, run_id: str, intrinsics: Intrins
     t = cfg.tracking
     odometry = None
     if t.odometry == "open3d":
-        odometry = RGBDOdometry(intrinsics.K, t.odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
+        odometry = RGBDOdometry(intrinsics.K, t.odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation,
+                                min_step=t.odometry_min_step)
     second_odometry = None
     if t.odometry == "open3d" and t.second_odometry_method != "none":
-        second_odometry = RGBDOdometry(intrinsics.K, t.second_odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation)
+        second_odometry = RGBDOdometry(intrinsics.K, t.second_odometry_method, tuple(t.odometry_iterations), t.odometry_depth_max, t.odometry_max_translation,
+                                       min_step=t.odometry_min_step)
     tracker = Tracker(tracker_params(cfg), intrinsics, odometry, rcfg, second_odometry)
     mapper = Mapper(mapper_params(cfg), intrinsics, rcfg, compaction_params(cfg), seed=cfg.seed + 1000 * agent_id)
     k = cfg.keyframing

@@ -89,6 +89,9 @@ class TrackingConfig(Section):
     odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "point_to_plane"
     odometry_iterations: list[int] = Field(default_factory=lambda: [500, 500, 500], description="per scale, coarse to fine")
     odometry_depth_max: float = Field(10.0, gt=0)
+    odometry_min_step: float = Field(
+        0.0, ge=0, description="point-to-plane: stop a scale when its update is below this (metres and radians), with the previous "
+        "frame's pyramid reused (agent/odometry.py); 0: Open3D's multi-scale function and its own stopping rule, as the reference")
     second_odometry_method: Literal["none", "point_to_plane", "hybrid", "intensity"] = Field(
         "hybrid", description="tried as another candidate when the first odometry fails or disagrees with constant velocity (needs select_init)")
     second_odometry_gate: float = Field(0.02, ge=0, description="metres of disagreement with constant velocity that trigger the second odometry")
