@@ -33,9 +33,9 @@ tracking:
   gn_pixel_step: 4
   odometry_iterations: [100, 60, 30]
   # Each scale stops when its update is below 1e-5 m and rad (the Gauss-Newton steps' rule), and the
-  # previous frame's pyramid is reused: 1.6-2.5x faster odometry, its errors those of Open3D's own
-  # loop to 0.003 mm; the curve, benchmarks/bm_odometry.py: 1e-4 as good and faster, 1e-3 lost a
-  # frame pair of every-3rd-frame motion by 66 mm, so two decades of margin (BENCHMARKS.md).
+  # previous frame's pyramid is reused: 1.4-2.5x faster odometry (1.6-2.1x on the demo scene) with
+  # Open3D's errors to 0.003 mm. The curve (benchmarks/bm_odometry.py): 1e-4 as good and faster,
+  # 1e-3 lost a frame pair of every-3rd-frame motion by 66 mm, so two decades of margin (BENCHMARKS.md).
   odometry_min_step: 1.0e-5
 mapping:
   iterations: 15
