@@ -56,16 +56,20 @@ def open3d_loop(K, caps):
     return odo
 
 
-def test_own_loop_is_open3ds_multi_scale_at_equal_iterations(tiny_seq):
+@pytest.mark.parametrize("caps", [CAPS, (5, 0, 0), (0, 5, 0)])
+def test_own_loop_is_open3ds_multi_scale_at_equal_iterations(tiny_seq, caps):
+    """(5, 0, 0) and (0, 5, 0) end at a coarse scale, so they see its depth, normals and intrinsics;
+    a full run would converge at the finest scale whatever the coarse ones did."""
     K = tiny_seq.intrinsics.K
-    ours, theirs = RGBDOdometry(K, iterations=CAPS, min_step=1e-30), open3d_loop(K, CAPS)
+    ours, theirs = RGBDOdometry(K, iterations=caps, min_step=1e-30), open3d_loop(K, caps)
     for i in (1, 2, 3):
         prev, cur = tiny_seq[i - 1], tiny_seq[i]
         a = ours.estimate(prev.rgb, prev.depth, cur.rgb, cur.depth)
         b = theirs.estimate(prev.rgb, prev.depth, cur.rgb, cur.depth)
-        assert a.ok and b.ok and a.iterations == CAPS and b.iterations == ()
+        assert a.ok and b.ok and a.iterations == caps and b.iterations == ()
         np.testing.assert_allclose(a.T_prev_cur, b.T_prev_cur, atol=1e-6)
         assert a.fitness == pytest.approx(b.fitness, abs=1e-6)
+        assert a.inlier_rmse == pytest.approx(b.inlier_rmse, rel=1e-4)
 
 
 def test_the_stop_rule_keeps_the_motion_in_fewer_iterations(tiny_seq):

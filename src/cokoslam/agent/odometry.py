@@ -28,11 +28,6 @@ from cokoslam.threads import open3d
 
 log = logging.getLogger(__name__)
 
-# Open3D's OdometryLossParams defaults, which its multi-scale function uses: projective
-# associations farther apart in depth than this are dropped; a pyramid level averages only
-# neighbours within twice it of the centre pixel.
-DEPTH_OUTLIER_TRUNC = 0.07
-DEPTH_HUBER_DELTA = 0.05
 _GAUSS_5 = (0.375, 0.25, 0.0625)  # the pyramid's 5-tap binomial weights, by distance
 
 
@@ -51,7 +46,8 @@ def pyr_down_depth(depth: np.ndarray, depth_diff: float) -> np.ndarray:
     5x5 binomial average around source pixel (2y, 2x) of the valid neighbours within `depth_diff`
     of that centre (so edges do not blur), invalid where the centre is."""
     rows, cols = depth.shape[0] // 2, depth.shape[1] // 2
-    padded = np.pad(depth.astype(np.float32, copy=False), 2, constant_values=np.nan)
+    depth = depth.astype(np.float32, copy=False)
+    padded = np.pad(depth, 2, constant_values=np.nan)
     centre = depth[0:2 * rows:2, 0:2 * cols:2]
     v_sum = np.zeros((rows, cols), np.float32)
     w_sum = np.zeros((rows, cols), np.float32)
@@ -77,9 +73,10 @@ class DepthPyramid:
     intrinsics: list
 
 
-def depth_pyramid(o3d, depth: np.ndarray, K: np.ndarray, levels: int, depth_max: float) -> DepthPyramid:
+def depth_pyramid(o3d, depth: np.ndarray, K: np.ndarray, levels: int, depth_max: float, depth_outlier_trunc: float) -> DepthPyramid:
     """Open3D's multi-scale point-to-plane pyramid of one frame: depth clipped to (0, depth_max)
-    (NaN outside), halved `levels - 1` times with `pyr_down_depth`, intrinsics divided by 2."""
+    (NaN outside), halved `levels - 1` times with `pyr_down_depth` (neighbours within twice the
+    association cut-off, as Open3D's function does), intrinsics divided by 2."""
     d = np.where((depth > 0) & (depth < depth_max), depth, np.nan).astype(np.float32)
     K_level = np.asarray(K, dtype=np.float64).copy()
     vertex, normal, intrinsics = [], [], []
@@ -91,7 +88,7 @@ def depth_pyramid(o3d, depth: np.ndarray, K: np.ndarray, levels: int, depth_max:
         normal.append(smooth.create_normal_map(np.nan).as_tensor())
         intrinsics.append(K_t)
         if level != levels - 1:
-            d = pyr_down_depth(d, 2 * DEPTH_OUTLIER_TRUNC)
+            d = pyr_down_depth(d, 2 * depth_outlier_trunc)
             K_level = K_level / 2
             K_level[2, 2] = 1.0
     return DepthPyramid(vertex[::-1], normal[::-1], intrinsics[::-1])
@@ -121,6 +118,9 @@ class RGBDOdometry:
         if min_step < 0:
             raise ValueError(f"odometry min_step must be >= 0, got {min_step}")
         self._method = methods[method]
+        # The loss parameters Open3D's multi-scale function uses by default (0.07 m association
+        # cut-off, 0.05 m Huber), read from Open3D so that both paths share them.
+        self._loss = odo.OdometryLossParams()
         self._iterations = tuple(int(n) for n in iterations)
         self._criteria = [odo.OdometryConvergenceCriteria(n) for n in self._iterations]
         self._K_np = np.asarray(K, dtype=np.float64)
@@ -129,7 +129,8 @@ class RGBDOdometry:
         self._max_translation = max_translation
         self._max_rotation_deg = max_rotation_deg
         self._min_fitness = min_fitness
-        # Own point-to-plane loop: stop rule and pyramid reuse (module docstring).
+        # Own point-to-plane loop: stop rule and pyramid reuse (module docstring); the other methods
+        # always run Open3D's function, whatever min_step says.
         self._min_step = float(min_step) if method == "point_to_plane" else 0.0
         self._last: tuple[np.ndarray, DepthPyramid] | None = None  # the last current frame's depth (a copy) and pyramid
 
@@ -141,9 +142,9 @@ class RGBDOdometry:
     def _pyramid(self, depth: np.ndarray) -> DepthPyramid:
         # Reused when the depth equals the last current frame's, compared by value (a copy is kept),
         # so a caller that refills one buffer in place never gets a stale pyramid.
-        if self._last is not None and self._last[0].shape == depth.shape and np.array_equal(self._last[0], depth):
+        if self._last is not None and np.array_equal(self._last[0], depth):
             return self._last[1]
-        return depth_pyramid(self._o3d, depth, self._K_np, len(self._iterations), self._depth_max)
+        return depth_pyramid(self._o3d, depth, self._K_np, len(self._iterations), self._depth_max, self._loss.depth_outlier_trunc)
 
     def _point_to_plane(self, prev_depth: np.ndarray, cur_depth: np.ndarray, guess: np.ndarray):
         """(T_prev_cur, fitness, inlier RMSE, iterations per scale) of the own coarse-to-fine loop."""
@@ -157,7 +158,7 @@ class RGBDOdometry:
             while n < cap:
                 res = o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane(
                     source.vertex[level], target.vertex[level], target.normal[level], source.intrinsics[level],
-                    T, DEPTH_OUTLIER_TRUNC, DEPTH_HUBER_DELTA)
+                    T, self._loss.depth_outlier_trunc, self._loss.depth_huber_delta)
                 n += 1
                 T = res.transformation.matmul(T)
                 fitness, rmse = float(res.fitness), float(res.inlier_rmse)
@@ -185,6 +186,7 @@ class RGBDOdometry:
                     self._depth_max,
                     self._criteria,
                     self._method,
+                    self._loss,
                 )
                 T = res.transformation.numpy().astype(np.float64)
                 fitness, rmse = float(res.fitness), float(res.inlier_rmse)
