@@ -32,9 +32,9 @@ tracking:
   gn_iterations: 6
   gn_pixel_step: 4
   odometry_iterations: [100, 60, 30]
-  # Each scale stops when its update is below 1e-5 m and rad (the Gauss-Newton steps' rule), and the
+  # Each scale stops when its update is below 1e-5 m and rad (gn_min_step's threshold), and the
   # previous frame's pyramid is reused: 1.4-2.5x faster odometry (1.6-2.1x on the demo scene) with
-  # Open3D's errors to 0.003 mm. The curve (benchmarks/bm_odometry.py): 1e-4 as good and faster,
+  # Open3D's errors to 0.01 mm. The curve (benchmarks/bm_odometry.py): 1e-4 as good and faster,
   # 1e-3 lost a frame pair of every-3rd-frame motion by 66 mm, so two decades of margin (BENCHMARKS.md).
   odometry_min_step: 1.0e-5
 mapping:
