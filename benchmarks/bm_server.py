@@ -6,11 +6,15 @@ true relative anchor pose), the relative pose error of every merged agent (agent
 ds.relative_gt(reference, agent)), PSNR of the coarse and refined merged maps rendered at the
 corrected keyframe poses vs the dataset's images at those frames, next to the agents' own
 submap PSNR (each submap alone at its keyframes), and wall time per server stage.
-Ground truth is read only here, after the server has finished.
+Ground truth is read only here, after the server has finished. With `--registration-only` the
+server stops after its loops and the pose graph (no merge, no refinement, no renders): the loop
+table, the merged agents' relative pose error and the registration seconds, in a minute or two.
 
 Usage:
     .venv/bin/python benchmarks/bm_server.py out/run_rd_a0 out/run_rd_a1 --dataset out/demo_scene
     .venv/bin/python benchmarks/bm_server.py RUN... --dataset DS --set registration.scene_scale=6 --json
+    .venv/bin/python benchmarks/bm_server.py runs/demo-2a --dataset DS --resize 320x240 --registration-only \
+        --set registration.icp_iterations=50
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the coko command: no spinning threads on a shared 2-core machine
 
 
@@ -73,6 +78,7 @@ def main() -> int:
     ap.add_argument("--config", default="synthetic", help="config name or path (server sections are used)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override key=value (repeatable)")
     ap.add_argument("--out", type=Path, default=None, help="server output folder (default: a temporary one)")
+    ap.add_argument("--registration-only", action="store_true", help="stop after the loops and the pose graph (no merge, refinement or renders)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
@@ -101,7 +107,11 @@ def main() -> int:
     wall0 = time.perf_counter()
     for m in msgs:
         server.add_submap(m)
-    summary = server.finish()
+    if args.registration_only:
+        res = server.solve()
+        summary = server._summary(res, server.corrections(), sum(m.n_gaussians for m in msgs), 0, 0)
+    else:
+        summary = server.finish()
     wall = time.perf_counter() - wall0
 
     # ----- evaluation (ground truth from here on) -----------------------------------------------
@@ -124,6 +134,8 @@ def main() -> int:
             row["err_cm"], row["err_deg"] = pose_error(np.array(rec["T_target_source"]), T_gt)
         loops.append(row)
 
+    if args.registration_only:
+        return _report_registration(args, msgs, summary, loops, rpe, cfg, decode_s, wall)
     corrections = server.corrections()
     views = []
     for a in summary["merged_agents"]:
@@ -159,6 +171,36 @@ def main() -> int:
     print(f"\n{len(msgs)} submaps from agents {result['agents']}; merged {result['merged_agents']}, unmerged {result['unmerged_agents']}")
     print(f"settings: {result['settings']}")
     print(f"\nloops: {result['loops_proposed']} proposed, {result['loops_accepted']} accepted")
+    _print_loops_and_rpe(loops, rpe)
+    print(f"\nPSNR on {len(views)} keyframe views: submaps alone {own_mean:.2f} dB (per agent {', '.join(f'{a}: {v:.2f}' for a, v in own.items())}), "
+          f"merged coarse {psnr_coarse:.2f} dB, merged refined {psnr_refined:.2f} dB")
+    print(f"Gaussians: {summary['gaussians']}; refine: {summary['refine']}")
+    print("\nseconds per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["timing_s"].items()) + f"; wall {wall:.1f}")
+    print(f"outputs: {out_dir}")
+    return 0
+
+
+def _report_registration(args, msgs, summary, loops, rpe, cfg, decode_s, wall) -> int:  # noqa: ANN001
+    import torch
+    from _machine import machine
+
+    result = {"submaps": len(msgs), "merged_agents": summary["merged_agents"], "unmerged_agents": summary["unmerged_agents"],
+              "loops_proposed": summary["loops_proposed"], "loops_accepted": summary["loops_accepted"], "loops": loops,
+              "relative_pose_error": rpe, "timing_s": summary["timing_s"], "wall_s": {"decode": round(decode_s, 2), "server": round(wall, 2)},
+              "settings": {"icp_iterations": cfg.registration.icp_iterations, "polish_iterations": cfg.registration.polish_iterations},
+              "machine": machine(torch.get_num_threads())}
+    if args.json:
+        print(json.dumps(result, indent=1, default=str))
+        return 0
+    print(f"machine: {result['machine']}")
+    print(f"\n{len(msgs)} submaps; merged {result['merged_agents']}, unmerged {result['unmerged_agents']}; settings {result['settings']}")
+    print(f"loops: {result['loops_proposed']} proposed, {result['loops_accepted']} accepted")
+    _print_loops_and_rpe(loops, rpe)
+    print("\nseconds per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["timing_s"].items()) + f"; wall {wall:.1f}")
+    return 0
+
+
+def _print_loops_and_rpe(loops: list[dict], rpe: dict) -> None:
     print(f"{'source':>8} {'target':>8} {'acc':>4} {'coarse':>9} {'kp inl':>6} {'fitness':>8} {'rel fit':>7} {'colour':>7} {'err cm':>7} "
           f"{'err deg':>8} {'s':>6}  reason")
     for r in loops:
@@ -168,12 +210,6 @@ def main() -> int:
     print("\nrelative pose error (agent_to_merged vs ground truth):")
     for a, e in rpe.items():
         print(f"  agent {a}: {e['trans_cm']:.2f} cm, {e['rot_deg']:.3f} deg")
-    print(f"\nPSNR on {len(views)} keyframe views: submaps alone {own_mean:.2f} dB (per agent {', '.join(f'{a}: {v:.2f}' for a, v in own.items())}), "
-          f"merged coarse {psnr_coarse:.2f} dB, merged refined {psnr_refined:.2f} dB")
-    print(f"Gaussians: {summary['gaussians']}; refine: {summary['refine']}")
-    print("\nseconds per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["timing_s"].items()) + f"; wall {wall:.1f}")
-    print(f"outputs: {out_dir}")
-    return 0
 
 
 if __name__ == "__main__":

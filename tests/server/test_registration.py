@@ -206,3 +206,47 @@ def test_icl_misaligned_icp_is_rejected_by_the_inlier_rmse_check():
     err = np.linalg.inv(T_gt) @ bad.T_target_source
     assert np.linalg.norm(err[:3, 3]) > 0.3
     assert not bad.accepted and "inlier RMSE" in bad.reason, bad.reason
+
+
+def test_registration_clouds_keep_their_levels_and_give_the_fresh_result():
+    """A RegistrationCloud registers as its arrays do, on first use and again with its kept levels
+    (the server's case: one submap in several loops), also against a cloud without colours; the
+    cache keeps only its most recent entries. Open3D's ICP and information sums are threaded, so
+    their order, and the last bits, vary from call to call: the float results are compared to 1e-12."""
+    from cokoslam.server.registration import RegistrationCloud, RegistrationCloudCache
+
+    rng = np.random.default_rng(3)
+    target = room_cloud(rng)
+    colors = np.stack([0.5 + 0.4 * np.sin(2.0 * target[:, 0]), 0.5 + 0.4 * np.sin(1.5 * target[:, 1]), 0.5 + 0.4 * np.cos(3.0 * target[:, 2])], 1)
+    T_true = big_transform()
+    source = (target - T_true[:3, 3]) @ T_true[:3, :3] + rng.normal(scale=0.002, size=target.shape)
+    p = RegistrationParams(ransac_iterations=20000).scaled(3.0)
+    fresh = register(source, target, p, colors, colors)
+    assert fresh.accepted and fresh.color_agreement is not None, fresh.reason
+    src, tgt = RegistrationCloud(source, colors), RegistrationCloud(target, colors)
+    for _ in range(2):  # first use builds the levels, the second reuses them
+        kept = register(src, tgt, p)
+        assert np.abs(kept.T_target_source - fresh.T_target_source).max() < 1e-12
+        assert (kept.fitness, kept.color_agreement, kept.n_correspondences) == (fresh.fitness, fresh.color_agreement, fresh.n_correspondences)
+        assert kept.inlier_rmse == pytest.approx(fresh.inlier_rmse, rel=1e-12)
+        assert np.abs(kept.information - fresh.information).max() <= 1e-12 * np.abs(fresh.information).max()
+    # Each cloud in the other role (a submap is the source of one loop and the target of another):
+    # the target's levels need normals, the source's do not.
+    back = register(tgt, src, p)
+    assert np.abs(back.T_target_source - register(target, source, p, colors, colors).T_target_source).max() < 1e-12
+    # The kept coloured target against an uncoloured source: no colour check, as with arrays.
+    bare = register(RegistrationCloud(source), tgt, p)
+    assert bare.color_agreement is None
+    assert np.abs(bare.T_target_source - register(source, target, p).T_target_source).max() < 1e-12
+    level = tgt.level(p.voxel_size / 4, p.normal_radius)
+    assert level is tgt.level(p.voxel_size / 4, p.normal_radius) and level.has_normals()
+    cache = RegistrationCloudCache(max_entries=2)
+    built = []
+
+    def make(key):
+        built.append(key)
+        return source, None
+
+    for key in ("a", "b", "a", "c", "b"):
+        cache.get(key, lambda key=key: make(key))
+    assert built == ["a", "b", "c", "b"]  # "b" was the least recently used when "c" came

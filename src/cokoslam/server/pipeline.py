@@ -47,7 +47,7 @@ from cokoslam.server.loop_detection import SubmapDescriptors, detect_loops
 from cokoslam.server.merge import merge_submaps
 from cokoslam.server.pose_graph import LoopEdge, PoseGraph, PoseGraphResult
 from cokoslam.server.refine import RefineParams, carve_free_space, refine, refine_targets
-from cokoslam.server.registration import RegistrationParams, register, register_from_guess
+from cokoslam.server.registration import RegistrationCloudCache, RegistrationParams, register, register_from_guess
 from cokoslam.transport.messages import PoseCorrectionMessage, SubmapMessage
 
 log = logging.getLogger(__name__)
@@ -199,6 +199,7 @@ class ServerPipeline:
         self.order: list[NodeId] = []  # arrival order
         self.descriptors: dict[NodeId, SubmapDescriptors] = {}
         self.clouds: dict[NodeId, tuple[np.ndarray, np.ndarray | None]] = {}  # points, colours
+        self.registration_clouds = RegistrationCloudCache()  # clouds() with their thinned levels, for loops to come
         self.keypoints: dict[NodeId, list[KeypointView]] = {}
         self.loops: list[LoopRecord] = []
         self.timing = {k: 0.0 for k in TIMING_KEYS}
@@ -285,20 +286,19 @@ class ServerPipeline:
         t0 = time.perf_counter()
         log.info("loop proposed %s -> %s (score %.4f)", source, target, score)
         try:
-            (cs, col_s), (ct, col_t) = self.cloud(source), self.cloud(target)
+            cs, ct = (self.registration_clouds.get(n, lambda n=n: self.cloud(n)) for n in (source, target))
         except ValueError as exc:
             seconds = time.perf_counter() - t0
             self.timing["registration"] += seconds
             log.warning("loop %s -> %s rejected: no cloud (%s)", source, target, exc)
             return LoopRecord(source, target, score, False, f"no cloud: {exc}", seconds=seconds)
         if self.p.registration_method == "icp_from_odometry":
-            # The guess assumes both anchors are in one frame: true within an agent (its odometry),
-            # arbitrary between agents that each start at their own origin.
+            # The guess assumes both anchors are in one frame: true within an agent (its odometry), arbitrary between agents.
             guess = np.linalg.inv(self.submaps[target].anchor_pose) @ self.submaps[source].anchor_pose
-            res = register_from_guess(cs, ct, guess, self.p.registration, col_s, col_t)
+            res = register_from_guess(cs, ct, guess, self.p.registration)
         else:
             matches = self.keypoint_matches(source, target) if self.p.registration.keypoints else None
-            res = register(cs, ct, self.p.registration, col_s, col_t, matches)
+            res = register(cs, ct, self.p.registration, keypoint_matches=matches)
         seconds = time.perf_counter() - t0
         self.timing["registration"] += seconds
         rec = LoopRecord(source, target, score, res.accepted, res.reason, res.fitness, res.inlier_rmse, None, seconds, res.color_agreement,

@@ -48,6 +48,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -139,11 +141,65 @@ def _cloud(points: np.ndarray, colors: np.ndarray | None = None):
     return pc
 
 
-def _features(pc, p: RegistrationParams):
+class RegistrationCloud:
+    """A registration cloud (points [M, 3], colours [M, 3] in [0, 1] or None) and its thinned copies.
+
+    Each voxel level, with or without normals at a radius, is computed on first use and kept: the
+    server registers one submap in several loops, and the fine stages' downsampling and normal
+    estimation were a third of its registration time. Open3D's voxel downsampling and normal
+    estimation are deterministic, so a kept level is what a fresh computation gives (the points
+    do not depend on whether the cloud carries colours). Levels are read only, never modified."""
+
+    def __init__(self, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+        self.points = np.asarray(points, dtype=np.float64)
+        self.colors = None if colors is None else np.asarray(colors, dtype=np.float64)
+        self._full = None
+        self._levels: dict[tuple[float, float | None], object] = {}
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def full(self):
+        """The whole cloud as an Open3D point cloud."""
+        if self._full is None:
+            self._full = _cloud(self.points, self.colors)
+        return self._full
+
+    def level(self, voxel: float, normal_radius: float | None = None):
+        """The cloud voxel-downsampled at `voxel` (Open3D), with normals (hybrid search: `normal_radius`,
+        30 neighbours) when a radius is given."""
+        key = (float(voxel), None if normal_radius is None else float(normal_radius))
+        if key not in self._levels:
+            down = self.full().voxel_down_sample(voxel)
+            if normal_radius is not None:
+                down.estimate_normals(open3d().geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+            self._levels[key] = down
+        return self._levels[key]
+
+
+class RegistrationCloudCache:
+    """The RegistrationClouds of the `max_entries` most recently used keys (submaps), levels and all
+    (about 30 MB a submap at the demo's sizes: a long run's submaps would not all fit)."""
+
+    def __init__(self, max_entries: int = 16) -> None:
+        self.max_entries = max_entries
+        self._clouds: OrderedDict[Hashable, RegistrationCloud] = OrderedDict()
+
+    def get(self, key: Hashable, points_and_colors: Callable[[], tuple[np.ndarray, np.ndarray | None]]) -> RegistrationCloud:
+        """The kept cloud of `key`, or a new one from `points_and_colors()` (which may raise)."""
+        if key in self._clouds:
+            self._clouds.move_to_end(key)
+        else:
+            self._clouds[key] = RegistrationCloud(*points_and_colors())
+            while len(self._clouds) > self.max_entries:
+                self._clouds.popitem(last=False)
+        return self._clouds[key]
+
+
+def _features(cloud: RegistrationCloud, p: RegistrationParams):
     o3d = open3d()
 
-    down = pc.voxel_down_sample(p.voxel_size)
-    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius, max_nn=30))
+    down = cloud.level(p.voxel_size, p.normal_radius)
     fpfh = o3d.pipelines.registration.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=p.fpfh_radius, max_nn=100))
     return down, fpfh
 
@@ -153,18 +209,22 @@ def _failed(reason: str, t0: float) -> RegistrationResult:
 
 
 def _input_clouds(source_points, target_points, source_colors, target_colors):
-    """Open3D clouds of both inputs, with colours only when both have them: (src, tgt, use_colors)."""
-    use_colors = source_colors is not None and target_colors is not None
-    return (_cloud(source_points, source_colors if use_colors else None), _cloud(target_points, target_colors if use_colors else None),
-            use_colors)
+    """Both inputs as RegistrationClouds (arrays are wrapped, RegistrationClouds pass through with
+    their own colours), and whether both carry colours: (src, tgt, use_colors)."""
+    src = source_points if isinstance(source_points, RegistrationCloud) else RegistrationCloud(source_points, source_colors)
+    tgt = target_points if isinstance(target_points, RegistrationCloud) else RegistrationCloud(target_points, target_colors)
+    return src, tgt, src.colors is not None and tgt.colors is not None
 
 
-def register(source_points: np.ndarray, target_points: np.ndarray, p: RegistrationParams = RegistrationParams(),
-             source_colors: np.ndarray | None = None, target_colors: np.ndarray | None = None,
+def register(source_points: np.ndarray | RegistrationCloud, target_points: np.ndarray | RegistrationCloud,
+             p: RegistrationParams = RegistrationParams(), source_colors: np.ndarray | None = None,
+             target_colors: np.ndarray | None = None,
              keypoint_matches: tuple[np.ndarray, np.ndarray] | None = None) -> RegistrationResult:
     """Register two clouds [M, 3] (each in its own anchor camera frame) with no initial guess.
 
-    Colours [M, 3] in [0, 1], when given for both clouds, enable the colour check. `keypoint_matches`
+    Colours [M, 3] in [0, 1], when given for both clouds, enable the colour check. A
+    RegistrationCloud instead of an array brings its own colours and keeps its thinned levels for
+    the next registration. `keypoint_matches`
     (source [m, 3], target [m, 3] matched 3D keypoints, server/keypoints.py): RANSAC on them gives
     the coarse pose when it finds at least min_keypoint_inliers; otherwise FPFH + RANSAC does
     (with p.fpfh_fallback; without it the pair is rejected)."""
@@ -240,8 +300,9 @@ def keypoint_coarse_pose(source: np.ndarray, target: np.ndarray, p: Registration
     return T, int(len(inliers(T, d)))
 
 
-def register_from_guess(source_points: np.ndarray, target_points: np.ndarray, T_guess: np.ndarray, p: RegistrationParams = RegistrationParams(),
-                        source_colors: np.ndarray | None = None, target_colors: np.ndarray | None = None) -> RegistrationResult:
+def register_from_guess(source_points: np.ndarray | RegistrationCloud, target_points: np.ndarray | RegistrationCloud, T_guess: np.ndarray,
+                        p: RegistrationParams = RegistrationParams(), source_colors: np.ndarray | None = None,
+                        target_colors: np.ndarray | None = None) -> RegistrationResult:
     """ICP only, from an initial guess (MAGiC-SLAM's registration, the `magic` preset's baseline).
 
     The guess comes from the agents' own odometry frames. Between agents that do not share an
@@ -277,10 +338,8 @@ def _polish(src, tgt, T: np.ndarray, p: RegistrationParams) -> np.ndarray:
 
     reg = o3d.pipelines.registration
     T_polished = T.copy()
-    normals = o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius / 4, max_nn=30)
     for distance, voxel in ((p.icp_distance / 2, p.voxel_size / 8), (p.icp_distance / 4, p.voxel_size / 16)):
-        s, t = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
-        t.estimate_normals(normals)
+        s, t = src.level(voxel), tgt.level(voxel, p.normal_radius / 4)
         T_polished = np.asarray(reg.registration_icp(s, t, distance, T_polished, reg.TransformationEstimationPointToPlane(),
                                                      reg.ICPConvergenceCriteria(1e-6, 1e-6, p.polish_iterations)).transformation).copy()
     dT = np.linalg.inv(T) @ T_polished
@@ -311,8 +370,7 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     src_fine = tgt_fine = prev_voxel = None
     for factor, voxel in ((4.0, p.voxel_size / 2), (2.0, p.voxel_size / 2), (1.0, p.voxel_size / 4)):
         if voxel != prev_voxel:
-            src_fine, tgt_fine = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
-            tgt_fine.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius, max_nn=30))
+            src_fine, tgt_fine = src.level(voxel), tgt.level(voxel, p.normal_radius)
             prev_voxel = voxel
         icp = reg.registration_icp(src_fine, tgt_fine, factor * p.icp_distance, T, reg.TransformationEstimationPointToPlane(),
                                    reg.ICPConvergenceCriteria(1e-6, 1e-6, p.icp_iterations))
