@@ -30,3 +30,5 @@ registration:
   # The paper's FPFH + RANSAC where the keypoints give too few inliers (the synthetic default drops
   # it, measured on its own scenes only).
   fpfh_fallback: true
+  # 500 ICP iterations a stage, the schema's: the synthetic default's 50 was measured on its own scenes only.
+  icp_iterations: 500

@@ -58,6 +58,12 @@ registration:
   # loops are accepted at the same poses (benchmarks/bm_server.py; BENCHMARKS.md "The FPFH
   # fallback"). icl.yaml turns it back on: real data was not measured.
   fpfh_fallback: false
+  # At most 50 point-to-plane ICP iterations a stage instead of 500. On two demo stores every
+  # accepted loop had converged by 30 (the same loops, poses and merge at 500, 100, 50 and 30; at
+  # 20 one loop moved by 0.35 cm); what ran on was the loops from a wrong keypoint pose, rejected
+  # by the colour check at any cap (the server's registration 69 -> 45 s on the demo store,
+  # benchmarks/bm_server.py --registration-only; BENCHMARKS.md "The server's registration").
+  icp_iterations: 50
 merge:
   # A CPU budget for the refinement (the reference runs 3000 steps on a GPU), with larger steps, and
   # opacities refined too, so Gaussians that one submap fitted and another's views contradict can
