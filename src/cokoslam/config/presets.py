@@ -24,6 +24,7 @@ PRESETS: dict[str, tuple[str, ...]] = {
         "registration.method=icp_from_odometry",
         "registration.color_check=false",
         "registration.polish_iterations=0",
+        "registration.icp_iterations=500",  # its code's ICPConvergenceCriteria (the synthetic config caps 50)
         "pose_graph.robust_kernel=none",
     ),
 }
