@@ -52,6 +52,7 @@ def colored_refit(src_pts, tgt_pts, src_col, tgt_col, T0: np.ndarray, p) -> np.n
 
     reg = o3d.pipelines.registration
     src, tgt, use_colors = _input_clouds(src_pts, tgt_pts, src_col, tgt_col)
+    src, tgt = src.full(), tgt.full()  # Open3D clouds: their downsampled copies get normals below
     T = T0.copy()
     for factor, voxel in ((4.0, p.voxel_size / 2), (2.0, p.voxel_size / 2), (1.0, p.voxel_size / 4)):
         s, t = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
@@ -73,6 +74,7 @@ def polish_refit(src_pts, tgt_pts, T0: np.ndarray, stages: list[tuple[float, flo
 
     reg = o3d.pipelines.registration
     src, tgt, _ = _input_clouds(src_pts, tgt_pts, None, None)
+    src, tgt = src.full(), tgt.full()
     T = T0.copy()
     for voxel, distance in stages:
         s, t = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)

@@ -186,7 +186,7 @@ def _report_registration(args, msgs, summary, loops, rpe, cfg, decode_s, wall) -
 
     result = {"submaps": len(msgs), "merged_agents": summary["merged_agents"], "unmerged_agents": summary["unmerged_agents"],
               "loops_proposed": summary["loops_proposed"], "loops_accepted": summary["loops_accepted"], "loops": loops,
-              "relative_pose_error": rpe, "timing_s": summary["timing_s"], "wall_s": {"decode": round(decode_s, 2), "server": round(wall, 2)},
+              "relative_pose_error": rpe, "timing_s": {k: summary["timing_s"][k] for k in ("loop_detection", "registration", "pose_graph")}, "wall_s": {"decode": round(decode_s, 2), "server": round(wall, 2)},
               "settings": {"icp_iterations": cfg.registration.icp_iterations, "polish_iterations": cfg.registration.polish_iterations},
               "machine": machine(torch.get_num_threads())}
     if args.json:
@@ -196,7 +196,8 @@ def _report_registration(args, msgs, summary, loops, rpe, cfg, decode_s, wall) -
     print(f"\n{len(msgs)} submaps; merged {result['merged_agents']}, unmerged {result['unmerged_agents']}; settings {result['settings']}")
     print(f"loops: {result['loops_proposed']} proposed, {result['loops_accepted']} accepted")
     _print_loops_and_rpe(loops, rpe)
-    print("\nseconds per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["timing_s"].items()) + f"; wall {wall:.1f}")
+    stages = ("loop_detection", "registration", "pose_graph")  # the others run in finish(), not here
+    print("\nseconds per stage: " + ", ".join(f"{k} {summary['timing_s'][k]:.2f}" for k in stages) + f"; wall {wall:.1f}")
     return 0
 
 

@@ -238,8 +238,18 @@ def test_registration_clouds_keep_their_levels_and_give_the_fresh_result():
     bare = register(RegistrationCloud(source), tgt, p)
     assert bare.color_agreement is None
     assert np.abs(bare.T_target_source - register(source, target, p).T_target_source).max() < 1e-12
+    with pytest.raises(ValueError, match="source colours given beside a RegistrationCloud"):
+        register(src, tgt, p, colors, None)
+    # A kept level is Open3D's downsampling and normals of the cloud, computed once.
+    import open3d as o3d
+
     level = tgt.level(p.voxel_size / 4, p.normal_radius)
-    assert level is tgt.level(p.voxel_size / 4, p.normal_radius) and level.has_normals()
+    assert level is tgt.level(p.voxel_size / 4, p.normal_radius)
+    direct = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)).voxel_down_sample(p.voxel_size / 4)
+    direct.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius, max_nn=30))
+    assert np.array_equal(np.asarray(level.points), np.asarray(direct.points))
+    assert np.array_equal(np.asarray(level.normals), np.asarray(direct.normals))
+    assert not tgt.level(p.voxel_size / 4).has_normals()  # a source's level: no normals
     cache = RegistrationCloudCache(max_entries=2)
     built = []
 

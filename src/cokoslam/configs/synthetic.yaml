@@ -58,11 +58,12 @@ registration:
   # loops are accepted at the same poses (benchmarks/bm_server.py; BENCHMARKS.md "The FPFH
   # fallback"). icl.yaml turns it back on: real data was not measured.
   fpfh_fallback: false
-  # At most 50 point-to-plane ICP iterations a stage instead of 500. On two demo stores every
-  # accepted loop had converged by 30 (the same loops, poses and merge at 500, 100, 50 and 30; at
-  # 20 one loop moved by 0.35 cm); what ran on was the loops from a wrong keypoint pose, rejected
-  # by the colour check at any cap (the server's registration 69 -> 45 s on the demo store,
-  # benchmarks/bm_server.py --registration-only; BENCHMARKS.md "The server's registration").
+  # At most 50 point-to-plane ICP iterations a stage instead of 500. On two demo stores the same
+  # loops, poses and merge at 500, 100 and 50 (at 30 a loop moved 0.002 cm, at 20 one 0.35 cm);
+  # what ran on was the loops from a wrong keypoint pose, rejected by the colour check at any cap.
+  # The server's registration on the demo store: 69 -> 48-49 s with the kept cloud levels,
+  # 74-79 s before both (benchmarks/bm_server.py --registration-only; BENCHMARKS.md "The server's
+  # registration").
   icp_iterations: 50
 merge:
   # A CPU budget for the refinement (the reference runs 3000 steps on a GPU), with larger steps, and

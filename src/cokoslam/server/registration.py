@@ -146,7 +146,7 @@ class RegistrationCloud:
 
     Each voxel level, with or without normals at a radius, is computed on first use and kept: the
     server registers one submap in several loops, and the fine stages' downsampling and normal
-    estimation were a third of its registration time. Open3D's voxel downsampling and normal
+    estimation were a quarter of its registration time. Open3D's voxel downsampling and normal
     estimation are deterministic, so a kept level is what a fresh computation gives (the points
     do not depend on whether the cloud carries colours). Levels are read only, never modified."""
 
@@ -211,6 +211,9 @@ def _failed(reason: str, t0: float) -> RegistrationResult:
 def _input_clouds(source_points, target_points, source_colors, target_colors):
     """Both inputs as RegistrationClouds (arrays are wrapped, RegistrationClouds pass through with
     their own colours), and whether both carry colours: (src, tgt, use_colors)."""
+    for cloud, colors, role in ((source_points, source_colors, "source"), (target_points, target_colors, "target")):
+        if isinstance(cloud, RegistrationCloud) and colors is not None:
+            raise ValueError(f"registration: {role} colours given beside a RegistrationCloud, which carries its own")
     src = source_points if isinstance(source_points, RegistrationCloud) else RegistrationCloud(source_points, source_colors)
     tgt = target_points if isinstance(target_points, RegistrationCloud) else RegistrationCloud(target_points, target_colors)
     return src, tgt, src.colors is not None and tgt.colors is not None
