@@ -370,11 +370,8 @@ def _refine_and_check(src, tgt, T_coarse: np.ndarray, ransac_fitness: float, p: 
     # too few correspondences to pull in and stops in a nearby minimum.
     T = T_coarse.copy()
     icp = None
-    src_fine = tgt_fine = prev_voxel = None
     for factor, voxel in ((4.0, p.voxel_size / 2), (2.0, p.voxel_size / 2), (1.0, p.voxel_size / 4)):
-        if voxel != prev_voxel:
-            src_fine, tgt_fine = src.level(voxel), tgt.level(voxel, p.normal_radius)
-            prev_voxel = voxel
+        src_fine, tgt_fine = src.level(voxel), tgt.level(voxel, p.normal_radius)  # kept: the second stage reuses the first's
         icp = reg.registration_icp(src_fine, tgt_fine, factor * p.icp_distance, T, reg.TransformationEstimationPointToPlane(),
                                    reg.ICPConvergenceCriteria(1e-6, 1e-6, p.icp_iterations))
         T = np.asarray(icp.transformation).copy()
